@@ -1,0 +1,1 @@
+"""The `emiff` command: one entry point, one module per subcommand (see main.py)."""

@@ -1,0 +1,1 @@
+"""Rigid transforms, camera projection and the one box layout of the project (boxes.py)."""

@@ -1,0 +1,87 @@
+"""Rigid 4x4 transforms, float64 end to end (world translations are in the thousands of metres).
+
+Naming: `T_a_b` maps points from frame b into frame a (p_a = T_a_b @ p_b), so
+T_world_vehicle_lidar is the pose of the vehicle LiDAR in the world, and
+T_a_b @ T_b_c = T_a_c. DAIR-V2X calibration files store "X_to_Y" maps, i.e. T_Y_X.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(3,3) rotation and (3,) or (3,1) translation -> (4,4) float64."""
+    T = np.eye(4, dtype=np.float64)
+    T[:3, :3] = np.asarray(R, dtype=np.float64).reshape(3, 3)
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def inv_T(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid (4,4) map (rotation part assumed orthonormal)."""
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4, dtype=np.float64)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def transform_points(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Apply a (4,4) map to (..., 3) points."""
+    pts = np.asarray(pts, dtype=np.float64)
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def nearest_rotation(R: np.ndarray) -> np.ndarray:
+    """Closest proper rotation to R in the Frobenius norm (SVD).
+
+    Some DAIR-V2X releases store calibration rotations with few digits, so they are not exactly
+    orthonormal (ARCHITECTURE.md §3); quaternions and inverses need a true rotation.
+    """
+    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(3,3) rotation -> quaternion (x, y, z, w), w >= 0. R is orthonormalised first."""
+    R = nearest_rotation(R)
+    tr = np.trace(R)
+    if tr > 0:
+        s = np.sqrt(tr + 1.0) * 2
+        w, x, y, z = 0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
+        w, x, y, z = (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
+        w, x, y, z = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
+    else:
+        s = np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
+        w, x, y, z = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
+    q = np.array([x, y, z, w], dtype=np.float64)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
+    """Quaternion (x, y, z, w) -> (3,3) rotation."""
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def project(K: np.ndarray, T_cam_src: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Project (N,3) points of frame src into pixels: returns uv (N,2) and depth (N,).
+
+    u = P0·X / P2·X with P = K·[R|t] (spec/dair_v2x.md §3); callers keep only depth > 0.
+    """
+    cam = transform_points(T_cam_src, pts)
+    depth = cam[:, 2]
+    uvw = cam @ np.asarray(K, dtype=np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = uvw[:, :2] / uvw[:, 2:3]
+    return uv, depth

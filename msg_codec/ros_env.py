@@ -1,0 +1,32 @@
+"""Environment every ROS process of the project runs with (no torch, no rclpy import here).
+
+Fast DDS reads FASTRTPS_DEFAULT_PROFILES_FILE when a participant is created, so call
+`use_shm_profile()` before `rclpy.init()`, and pass `ros_env(...)` to every child process.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+SHM_PROFILE = Path(__file__).with_name("fastdds_shm.xml")
+
+
+def use_shm_profile() -> None:
+    """Point Fast DDS at the shipped shared-memory profile unless the user chose another one."""
+    os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(SHM_PROFILE))
+
+
+def ros_env(domain_id: int | None = None, log_dir: str | os.PathLike | None = None,
+            base: dict[str, str] | None = None) -> dict[str, str]:
+    """A copy of `base` (default os.environ) with the project's ROS settings for a child process."""
+    env = dict(os.environ if base is None else base)
+    env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(SHM_PROFILE))
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if domain_id is not None:
+        if not 1 <= int(domain_id) <= 101:
+            raise ValueError(f"ROS_DOMAIN_ID {domain_id} outside 1..101 (higher ids hit ephemeral ports)")
+        env["ROS_DOMAIN_ID"] = str(int(domain_id))
+    if log_dir is not None:
+        env["ROS_LOG_DIR"] = str(log_dir)
+    env["PYTHONUNBUFFERED"] = "1"
+    return env

@@ -1,0 +1,30 @@
+"""Shared fixtures. Multi-process ROS tests each get their own ROS_DOMAIN_ID, LOCALHOST discovery,
+a temporary ROS_LOG_DIR and the shared-memory Fast DDS profile (spec/ros2_from_pypi.md §3-4)."""
+from __future__ import annotations
+
+import os
+import random
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from msg_codec.ros_env import ros_env  # noqa: E402
+
+# One random offset per pytest run, then consecutive ids per test: two suites running at once on one
+# machine are unlikely to share a domain, and one suite never reuses an id.
+_DOMAIN_IDS = iter((random.Random(os.getpid()).randrange(101) + i) % 101 + 1 for i in range(10**6))
+
+
+@pytest.fixture
+def ros_domain(tmp_path) -> dict[str, str]:
+    """Environment for child processes of one test: its own domain id, log dir and SHM profile."""
+    log_dir = tmp_path / "ros_log"
+    log_dir.mkdir()
+    env = ros_env(domain_id=next(_DOMAIN_IDS), log_dir=log_dir)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    return env

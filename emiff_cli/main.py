@@ -17,7 +17,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "topic": ("replay.topic_tools", "topic list|hz|bw|echo (the ros2 command is not on PyPI)"),
     "model": ("emiff_core.model.summary", "print a preset's shapes, parameters, MACs and transmitted bytes"),
     "train": ("emiff_core.train", "train a preset/variant on a DAIR-V2X-C folder"),
-    "eval": ("emiff_core.evaluate_cli", "score a checkpoint, result JSONs or a recording with the DAIR-V2X protocol"),
+    "eval": ("emiff_cli.eval_cmd", "score a checkpoint, result JSONs or a recording with the DAIR-V2X protocol"),
     "demo": ("emiff_cli.demo", "the one-command demo: sample, convert, both nodes, replay, summary"),
 }
 

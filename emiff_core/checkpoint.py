@@ -1,0 +1,67 @@
+"""Checkpoints: `torch.save` of plain tensors plus the resolved config dict; loaded with weights_only=True.
+
+Layout (ARCHITECTURE.md §4, STYLE.md "the checkpoint stores its config"):
+  {"format": "emiff-checkpoint", "version": 1, "config": ModelConfig.to_dict(), "model": state_dict,
+   "storage": "fp32" | "fp16", "extra": {...}}
+`extra` holds what training needs to continue (optimizer, scheduler, step, RNG states, args) or nothing
+for a shipped file. fp16 storage halves the shipped file; loading gives float32 tensors back.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from emiff_core.model.config import ModelConfig
+
+FORMAT = "emiff-checkpoint"
+VERSION = 1
+# The embedded default that the demo and the nodes load (see checkpoints/MAKING.md).
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "lite_synthetic.pt"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that is missing, unreadable or not in this format."""
+
+
+def _unwrap(model: nn.Module) -> nn.Module:
+    return model.module if hasattr(model, "module") else model  # DistributedDataParallel
+
+
+def save_checkpoint(path, model: nn.Module, cfg: ModelConfig, extra: dict | None = None, half: bool = False) -> Path:
+    """Write atomically (tmp file + rename) so a killed run never leaves a torn last.pt."""
+    state = {k: v.detach().cpu() for k, v in _unwrap(model).state_dict().items()}
+    if half:
+        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
+    blob = {"format": FORMAT, "version": VERSION, "config": cfg.to_dict(), "model": state,
+            "storage": "fp16" if half else "fp32", "extra": extra or {}}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_checkpoint(path=None, map_location="cpu") -> tuple[ModelConfig, dict, dict]:
+    """-> (cfg, state_dict with float32 floating tensors, extra). path None: the shipped default."""
+    path = Path(path) if path is not None else DEFAULT_CHECKPOINT
+    if not path.is_file():
+        hint = " (the shipped default: see emiff_core/checkpoints/MAKING.md)" if path == DEFAULT_CHECKPOINT else ""
+        raise CheckpointError(f"{path}: no such checkpoint file{hint}")
+    try:
+        blob = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # torch raises several types (UnpicklingError, RuntimeError, EOFError)
+        raise CheckpointError(f"{path}: not a loadable torch file with weights_only=True ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0] if str(e) else ''})") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not an EMIFF checkpoint (expected format {FORMAT!r})")
+    if blob.get("version") != VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {blob.get('version')}, this code reads {VERSION}")
+    try:
+        cfg = ModelConfig.from_dict(blob["config"])
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(f"{path}: config: {e}") from None
+    state = {k: v.float() if v.is_floating_point() else v for k, v in blob["model"].items()}
+    return cfg, state, blob.get("extra", {})

@@ -1,0 +1,146 @@
+"""CameraInfo, PoseStamped and stamps <-> plain numpy (ARCHITECTURE.md §3, topic table).
+
+Stamps are integer nanoseconds everywhere in the project (STYLE.md §10); builtin_interfaces/Time is (int32 sec,
+uint32 nanosec). Poses are float64 end to end (world translations are in the thousands of metres).
+
+The quaternion helpers are re-stated here because msg_codec must not import emiff_core; they follow the same
+convention as emiff_core/geometry/transforms.py: (x, y, z, w), w >= 0.
+"""
+from __future__ import annotations
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseStamped
+from sensor_msgs.msg import CameraInfo
+
+from msg_codec.errors import MessageFieldError
+
+NS_PER_S = 1_000_000_000
+_INT32 = (-2**31, 2**31 - 1)
+
+
+# ---- stamps ------------------------------------------------------------------------------------------------------
+def ns_to_stamp(ns: int) -> Time:
+    """Integer ns -> builtin_interfaces/Time (nanosec in [0, 1e9), sec may be negative)."""
+    ns = int(ns)
+    sec, nanosec = divmod(ns, NS_PER_S)
+    if not _INT32[0] <= sec <= _INT32[1]:
+        raise MessageFieldError(f"stamp {ns} ns: sec {sec} outside int32 {_INT32}")
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def stamp_to_ns(t: Time) -> int:
+    """builtin_interfaces/Time -> integer ns (exact)."""
+    return int(t.sec) * NS_PER_S + int(t.nanosec)
+
+
+# ---- rotations -------------------------------------------------------------------------------------------------------
+def nearest_rotation(R: np.ndarray) -> np.ndarray:
+    """Closest proper rotation to R (Frobenius norm, by SVD). DAIR-V2X stores some rotations with few digits,
+    so they are not exactly orthonormal (ARCHITECTURE.md §3); a quaternion needs a true rotation."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3) or not np.isfinite(R).all():
+        raise MessageFieldError(f"rotation: expected finite (3, 3), got {R.shape} {R.ravel().tolist()}")
+    U, _, Vt = np.linalg.svd(R)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def rotation_to_quat(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation -> unit quaternion (x, y, z, w), w >= 0. R is orthonormalised (SVD) first."""
+    R = nearest_rotation(R)
+    # Shepperd: take the largest of 4w^2, 4x^2, 4y^2, 4z^2 as the divisor, for stability
+    d = np.array([np.trace(R), R[0, 0], R[1, 1], R[2, 2]])
+    k = int(np.argmax([d[0], 2 * d[1] - d[0], 2 * d[2] - d[0], 2 * d[3] - d[0]]))
+    if k == 0:
+        s = 2 * np.sqrt(1 + d[0])
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
+    elif k == 1:
+        s = 2 * np.sqrt(1 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif k == 2:
+        s = 2 * np.sqrt(1 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = 2 * np.sqrt(1 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
+    q = np.array(q, dtype=np.float64)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def quat_to_rotation(q: np.ndarray) -> np.ndarray:
+    """Quaternion (x, y, z, w), normalised here -> (3, 3) rotation."""
+    q = np.asarray(q, dtype=np.float64)
+    n = np.linalg.norm(q)
+    if q.shape != (4,) or not np.isfinite(q).all() or n < 1e-9:
+        raise MessageFieldError(f"quaternion {q.tolist()}: expected 4 finite values with non-zero norm")
+    x, y, z, w = q / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+# ---- PoseStamped -----------------------------------------------------------------------------------------------------
+def pose_msg(T: np.ndarray, stamp_ns: int, frame_id: str = "world") -> PoseStamped:
+    """(4, 4) T_frame<-child -> PoseStamped (the child's pose in `frame_id`). The rotation is orthonormalised
+    by SVD before it becomes a quaternion (ARCHITECTURE.md §3)."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise MessageFieldError(f"pose T: expected finite (4, 4), got {T.shape}")
+    msg = PoseStamped()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    p, o = msg.pose.position, msg.pose.orientation
+    p.x, p.y, p.z = (float(v) for v in T[:3, 3])
+    o.x, o.y, o.z, o.w = (float(v) for v in rotation_to_quat(T[:3, :3]))
+    return msg
+
+
+def pose_to_T(msg: PoseStamped) -> np.ndarray:
+    """PoseStamped -> (4, 4) float64 (quaternion normalised; translation bit-exact)."""
+    p, o = msg.pose.position, msg.pose.orientation
+    t = np.array([p.x, p.y, p.z], dtype=np.float64)
+    if not np.isfinite(t).all():
+        raise MessageFieldError(f"pose position {t.tolist()}: expected finite values")
+    T = np.eye(4, dtype=np.float64)
+    T[:3, :3] = quat_to_rotation(np.array([o.x, o.y, o.z, o.w]))
+    T[:3, 3] = t
+    return T
+
+
+# ---- CameraInfo --------------------------------------------------------------------------------------------------------
+def camera_info_msg(K: np.ndarray, D: np.ndarray, width: int, height: int, stamp_ns: int,
+                    frame_id: str) -> CameraInfo:
+    """K (3, 3), D (plumb_bob: k1 k2 p1 p2 k3, DAIR `cam_D`), image size -> CameraInfo with P = [K 0], R = I."""
+    K = np.asarray(K, dtype=np.float64)
+    D = np.asarray(D, dtype=np.float64).ravel()
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise MessageFieldError(f"camera K: expected finite (3, 3), got {K.shape} {K.ravel().tolist()}")
+    if D.size != 5 or not np.isfinite(D).all():
+        raise MessageFieldError(f"camera D {D.tolist()}: plumb_bob expects 5 finite values (k1 k2 p1 p2 k3)")
+    if not (0 < int(width) < 2**32 and 0 < int(height) < 2**32):
+        raise MessageFieldError(f"camera size {width}x{height}: expected positive uint32")
+    msg = CameraInfo()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.width, msg.height = int(width), int(height)
+    msg.distortion_model = "plumb_bob"
+    msg.d = D.tolist()
+    msg.k = K.ravel()
+    msg.r = np.eye(3).ravel()
+    msg.p = np.hstack([K, np.zeros((3, 1))]).ravel()
+    return msg
+
+
+def camera_info_arrays(msg: CameraInfo) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """CameraInfo -> (K (3, 3) float64, D (n,) float64, width, height)."""
+    K = np.array(msg.k, dtype=np.float64).reshape(3, 3)
+    D = np.array(msg.d, dtype=np.float64)
+    if not np.isfinite(K).all() or not np.isfinite(D).all():
+        raise MessageFieldError(f"CameraInfo k {K.ravel().tolist()} / d {D.tolist()}: expected finite values")
+    if K[2, 2] == 0:
+        raise MessageFieldError(f"CameraInfo k {K.ravel().tolist()}: all zero (uncalibrated camera)")
+    return K, D, int(msg.width), int(msg.height)

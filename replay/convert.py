@@ -1,0 +1,153 @@
+"""`emiff convert DAIR_ROOT OUT.mcap`: the replay topics of ARCHITECTURE.md §3 for every pair, in an MCAP
+(§4: profile ros2, ros2msg schemas, cdr messages, log time = publish time = stamp, zstd chunks).
+
+Each pair gives 8 messages: vehicle image/camera_info/camera pose/vehicle pose and GT at the vehicle
+image_timestamp, infrastructure image/camera_info/camera pose at the infrastructure image_timestamp.
+A pair's messages are sorted by log time; pairs follow data_info order (spec/dair_v2x.md §4), so a
+replay gives the frames in the order the evaluation uses. Metadata `emiff.convert` keeps the arguments
+and `emiff.pairs` the pair ids, so that a recording of the detections can be scored later.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+# (topic, type) of every replay topic, in the order a pair writes them at equal stamps.
+VEHICLE_IMAGE = "/vehicle/camera/image/compressed"
+VEHICLE_INFO = "/vehicle/camera/camera_info"
+VEHICLE_CAM_POSE = "/vehicle/camera/pose"
+VEHICLE_POSE = "/vehicle/pose"
+INFRA_IMAGE = "/infrastructure/camera/image/compressed"
+INFRA_INFO = "/infrastructure/camera/camera_info"
+INFRA_CAM_POSE = "/infrastructure/camera/pose"
+GT_BOXES = "/ground_truth/boxes"
+TOPIC_TYPES: dict[str, str] = {
+    INFRA_IMAGE: "sensor_msgs/msg/CompressedImage",
+    INFRA_INFO: "sensor_msgs/msg/CameraInfo",
+    INFRA_CAM_POSE: "geometry_msgs/msg/PoseStamped",
+    VEHICLE_IMAGE: "sensor_msgs/msg/CompressedImage",
+    VEHICLE_INFO: "sensor_msgs/msg/CameraInfo",
+    VEHICLE_CAM_POSE: "geometry_msgs/msg/PoseStamped",
+    VEHICLE_POSE: "geometry_msgs/msg/PoseStamped",
+    GT_BOXES: "visualization_msgs/msg/MarkerArray",
+}
+# Frames (ARCHITECTURE.md §3).
+VEHICLE_CAMERA_FRAME = "vehicle_camera"
+INFRA_CAMERA_FRAME = "infrastructure_camera"
+VEHICLE_LIDAR_FRAME = "vehicle_lidar"
+WORLD_FRAME = "world"
+
+METADATA_CONVERT = "emiff.convert"
+METADATA_PAIRS = "emiff.pairs"
+
+
+def _image_msg(path: Path, stamp_ns: int, frame_id: str):
+    from sensor_msgs.msg import CompressedImage
+    from msg_codec.camera import ns_to_stamp
+    msg = CompressedImage()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.format = "jpeg"
+    msg.data = path.read_bytes()  # the dataset JPEG as it is (bytes assignment: ~1 ms for 6 MB, §3 of the spec)
+    return msg
+
+
+def pair_messages(pair) -> list[tuple[str, int, object]]:
+    """One PairSample -> [(topic, stamp_ns, rclpy message)] sorted by stamp (stable: vehicle side first at ties)."""
+    from msg_codec.camera import camera_info_msg, pose_msg
+    from msg_codec.markers import boxes_to_marker_array
+    v_ns = int(pair.vehicle_stamp_us) * 1000
+    i_ns = int(pair.infra_stamp_us) * 1000
+    vc, ic = pair.vehicle_cam, pair.infra_cam
+    boxes = np.asarray(pair.gt_boxes, dtype=np.float64).reshape(-1, 7)  # (N, 7) vehicle_lidar
+    out = [
+        (VEHICLE_IMAGE, v_ns, _image_msg(Path(pair.vehicle_image), v_ns, VEHICLE_CAMERA_FRAME)),
+        (VEHICLE_INFO, v_ns, camera_info_msg(vc.K, vc.D, vc.width, vc.height, v_ns, VEHICLE_CAMERA_FRAME)),
+        (VEHICLE_CAM_POSE, v_ns, pose_msg(vc.T_world_cam, v_ns, WORLD_FRAME)),
+        (VEHICLE_POSE, v_ns, pose_msg(pair.T_world_vehicle_lidar, v_ns, WORLD_FRAME)),
+        (GT_BOXES, v_ns, boxes_to_marker_array(boxes, np.ones(len(boxes)), v_ns, VEHICLE_LIDAR_FRAME, ns="car")),
+        (INFRA_IMAGE, i_ns, _image_msg(Path(pair.infra_image), i_ns, INFRA_CAMERA_FRAME)),
+        (INFRA_INFO, i_ns, camera_info_msg(ic.K, ic.D, ic.width, ic.height, i_ns, INFRA_CAMERA_FRAME)),
+        (INFRA_CAM_POSE, i_ns, pose_msg(ic.T_world_cam, i_ns, WORLD_FRAME)),
+    ]
+    return sorted(out, key=lambda m: m[1])
+
+
+def pairs_metadata(pairs) -> dict[str, str]:
+    """Pair ids per vehicle stamp, as JSON: [[vehicle_stamp_ns, vehicle_id, infra_id, infra_stamp_ns], ...]."""
+    rows = [[int(p.vehicle_stamp_us) * 1000, p.vehicle_id, p.infra_id, int(p.infra_stamp_us) * 1000] for p in pairs]
+    return {"columns": "vehicle_stamp_ns,vehicle_id,infra_id,infra_stamp_ns", "pairs": json.dumps(rows),
+            "count": str(len(rows))}
+
+
+def convert(root: str | Path, out: str | Path, split: str = "all", split_file: str | None = None,
+            async_k: int = 0, limit: int | None = None, progress: bool = True):
+    """Write OUT (atomically). Returns the McapWriter (closed) with its per-topic counts and bytes."""
+    from rclpy.serialization import serialize_message
+    from emiff_core.data import load_pairs
+    from replay.mcap_io import McapWriter
+    from replay.progress import Progress
+
+    pairs = load_pairs(root, split=split, split_file=split_file, async_k=async_k, limit=limit)
+    args = {"root": str(Path(root).resolve()), "split": split, "split_file": str(split_file or ""),
+            "async_k": str(async_k), "limit": "" if limit is None else str(limit)}
+    with McapWriter(out, library="emiff convert") as writer:
+        with Progress(len(pairs), "convert", stream=sys.stderr if progress else _NullStream()) as bar:
+            for index, pair in enumerate(pairs):
+                for topic, stamp_ns, msg in pair_messages(pair):
+                    # MCAP sequence = pair index: `emiff replay --limit` groups a pair's messages by it
+                    writer.write(topic, TOPIC_TYPES[topic], serialize_message(msg), stamp_ns, stamp_ns, sequence=index)
+                bar.update()
+        writer.add_metadata(METADATA_CONVERT, args)
+        writer.add_metadata(METADATA_PAIRS, pairs_metadata(pairs))
+    return writer
+
+
+class _NullStream:
+    def write(self, _s: str) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="emiff convert", description=__doc__.split("\n")[0])
+    p.add_argument("root", help="DAIR-V2X-C folder (cooperative-vehicle-infrastructure/)")
+    p.add_argument("out", help="output .mcap")
+    p.add_argument("--split", default="all", help="train|val|test|test_A|all (default all)")
+    p.add_argument("--split-file", default=None, help="cooperative split JSON (default: the official one)")
+    p.add_argument("--limit", type=int, default=None, help="first N pairs only")
+    p.add_argument("--async-k", type=int, default=0, help="VIC-Async-k: infrastructure frame k steps earlier")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
+    from emiff_core.data import DatasetError
+    from replay.mcap_io import McapIOError
+    if a.limit is not None and a.limit < 1:
+        print(f"emiff convert: --limit {a.limit}: expected a positive number of pairs", file=sys.stderr)
+        return 2
+    try:
+        writer = convert(a.root, a.out, a.split, a.split_file, a.async_k, a.limit, progress=not a.no_progress)
+    except DatasetError as e:
+        print(f"emiff convert: {e}", file=sys.stderr)
+        return 2
+    except McapIOError as e:
+        print(f"emiff convert: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"emiff convert: interrupted, {a.out} not written", file=sys.stderr)
+        return 130
+    total_msgs, total_bytes = sum(writer.counts.values()), Path(a.out).stat().st_size
+    for topic in TOPIC_TYPES:
+        print(f"{topic:<42} {writer.counts[topic]:>7} msgs {writer.data_bytes[topic]:>14,} B")
+    print(f"wrote {a.out}: {total_msgs} messages, {sum(writer.data_bytes.values()):,} B of CDR, "
+          f"{total_bytes:,} B on disk")
+    return 0

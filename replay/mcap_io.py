@@ -1,0 +1,227 @@
+"""MCAP helpers with raw CDR (ARCHITECTURE.md §4, spec/ros2_from_pypi.md §6).
+
+Writing: profile `ros2`, one schema per message type (encoding `ros2msg`, text from msg_codec.schema),
+one channel per topic (message encoding `cdr`), zstd chunks, and an atomic file: everything goes to
+`OUT.partial`, which is renamed to OUT only when the summary has been written, and removed on any
+exception (Ctrl-C included). Reading: raw messages in file order, channel summary, metadata.
+
+Also the safe 'pkg/msg/Type' -> class import used by every tool that meets type names from outside
+(an MCAP schema, the ROS graph, the command line): the name is checked against a regex and only
+`<pkg>.msg` is ever imported.
+"""
+from __future__ import annotations
+
+import importlib
+import os
+import re
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Iterator
+
+from mcap.exceptions import McapError as _LibMcapError
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+_MSG_TYPE_RE = re.compile(r"^([a-z][a-z0-9_]*)/msg/([A-Z][A-Za-z0-9]*)$")
+
+
+class McapIOError(Exception):
+    """Root of this module's errors; the message names the file or type and what was expected."""
+
+
+def msg_class(type_name: str) -> type:
+    """'sensor_msgs/msg/CompressedImage' -> the rclpy message class. Only `<pkg>.msg` modules are imported."""
+    m = _MSG_TYPE_RE.match(type_name or "")
+    if m is None:
+        raise McapIOError(f"message type {type_name!r}: expected 'package/msg/Type' "
+                          f"(lower-case package, CamelCase type)")
+    pkg, name = m.groups()
+    try:
+        module = importlib.import_module(f"{pkg}.msg")
+    except ImportError as e:
+        raise McapIOError(f"message type {type_name!r}: package {pkg!r} has no importable msg module ({e})") from e
+    cls = getattr(module, name, None)
+    if not isinstance(cls, type) or not hasattr(cls, "get_fields_and_field_types"):
+        raise McapIOError(f"message type {type_name!r}: {pkg}.msg has no message class {name!r}")
+    return cls
+
+
+def type_name_of(cls: type) -> str:
+    """The rclpy message class -> 'pkg/msg/Type' (its module is `pkg.msg._type`)."""
+    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+
+
+def message_stamp_ns(msg) -> int | None:
+    """The stamp a message carries: header.stamp, or the first marker's for a MarkerArray (detections and
+    GT have no top-level header, ARCHITECTURE.md §3); None if it has neither."""
+    header = getattr(msg, "header", None)
+    if header is None:
+        markers = getattr(msg, "markers", None)
+        header = markers[0].header if markers else None
+    if header is None or not hasattr(header, "stamp"):
+        return None
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+class McapWriter:
+    """Atomic ros2-profile MCAP writer for already-serialised CDR messages.
+
+    with McapWriter(out) as w:
+        w.write("/vehicle/pose", "geometry_msgs/msg/PoseStamped", cdr_bytes, log_time_ns)
+    """
+
+    def __init__(self, path: str | os.PathLike, chunk_size: int = 4 * 1024 * 1024, library: str = "emiff"):
+        from msg_codec.schema import schema_text  # codec helper: ros2msg text with its dependencies
+        self._schema_text = schema_text
+        self.path = Path(path)
+        self.partial = self.path.with_name(self.path.name + ".partial")
+        self._file = open(self.partial, "wb")
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="ros2", library=library)
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, str]] = {}
+        self.counts: Counter[str] = Counter()       # messages per topic
+        self.data_bytes: Counter[str] = Counter()   # CDR bytes per topic (before compression)
+        self._closed = False
+
+    def channel(self, topic: str, type_name: str) -> int:
+        """Channel id of `topic`, registering its schema (once per type) and the channel on first use."""
+        known = self._channels.get(topic)
+        if known is not None:
+            if known[1] != type_name:
+                raise McapIOError(f"{self.path}: topic {topic} was registered as {known[1]}, now written as {type_name}")
+            return known[0]
+        if type_name not in self._schemas:
+            text = self._schema_text(type_name)
+            self._schemas[type_name] = self._writer.register_schema(
+                name=type_name, encoding="ros2msg", data=text.encode("utf-8"))
+        cid = self._writer.register_channel(topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name])
+        self._channels[topic] = (cid, type_name)
+        return cid
+
+    def write(self, topic: str, type_name: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None,
+              sequence: int | None = None) -> None:
+        """Add one CDR message; `sequence` defaults to the per-topic count (the converter passes the pair index)."""
+        cid = self.channel(topic, type_name)
+        self._writer.add_message(channel_id=cid, log_time=int(log_time_ns), data=bytes(data),
+                                 publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
+                                 sequence=self.counts[topic] if sequence is None else int(sequence))
+        self.counts[topic] += 1
+        self.data_bytes[topic] += len(data)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        bad = [k for k, v in data.items() if not isinstance(k, str) or not isinstance(v, str)]
+        if bad:
+            raise McapIOError(f"{self.path}: metadata {name!r} keys {bad} must map str -> str")
+        self._writer.add_metadata(name, dict(data))
+
+    def close(self) -> Path:
+        """Write the summary and footer, then rename OUT.partial -> OUT."""
+        if self._closed:
+            return self.path
+        self._closed = True
+        try:
+            self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        finally:
+            self._file.close()
+        os.replace(self.partial, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Drop everything written so far: no OUT, no OUT.partial."""
+        if self._closed:
+            return
+        self._closed = True
+        self._file.close()
+        self.partial.unlink(missing_ok=True)
+
+    def __enter__(self) -> "McapWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+@dataclass(frozen=True)
+class RawMessage:
+    topic: str
+    type_name: str
+    log_time_ns: int
+    publish_time_ns: int
+    sequence: int          # the converter's pair index; the per-topic count in recordings
+    data: bytes
+
+
+@dataclass(frozen=True)
+class ChannelInfo:
+    topic: str
+    type_name: str
+    count: int
+
+
+def _open(path: str | os.PathLike):
+    path = Path(path)
+    if not path.is_file():
+        raise McapIOError(f"{path}: no such MCAP file")
+    return path, open(path, "rb")
+
+
+@dataclass(frozen=True)
+class McapSummary:
+    channels: list[ChannelInfo]
+    start_ns: int          # first and last log time of the file
+    end_ns: int
+
+    def topic_types(self) -> dict[str, str]:
+        return {c.topic: c.type_name for c in self.channels}
+
+
+def read_summary(path: str | os.PathLike) -> McapSummary:
+    """Topics of an MCAP with their schema name and message count, and the log-time range (summary section)."""
+    path, f = _open(path)
+    with f:
+        try:
+            summary = make_reader(f).get_summary()
+        except (_LibMcapError, ValueError, EOFError) as e:
+            raise McapIOError(f"{path}: not a readable MCAP file ({e})") from e
+    if summary is None or summary.statistics is None:
+        raise McapIOError(f"{path}: MCAP has no summary statistics (was it finalised?)")
+    stats = summary.statistics
+    channels = []
+    for cid, ch in sorted(summary.channels.items()):
+        schema = summary.schemas.get(ch.schema_id)
+        if ch.message_encoding != "cdr" or schema is None or schema.encoding != "ros2msg":
+            raise McapIOError(f"{path}: channel {ch.topic} is {ch.message_encoding}/"
+                              f"{schema.encoding if schema else 'no schema'}, expected cdr/ros2msg")
+        channels.append(ChannelInfo(ch.topic, schema.name, int(stats.channel_message_counts.get(cid, 0))))
+    return McapSummary(channels, int(stats.message_start_time), int(stats.message_end_time))
+
+
+def iter_raw(path: str | os.PathLike, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
+    """Messages in FILE order (the converter writes each pair's messages sorted by log time, pairs in
+    data_info order, so file order is the intended replay order)."""
+    path, f = _open(path)
+    topics = None if topics is None else list(topics)
+    with f:
+        try:
+            for schema, channel, message in make_reader(f).iter_messages(topics=topics, log_time_order=False):
+                yield RawMessage(channel.topic, schema.name if schema else "", message.log_time,
+                                 message.publish_time, message.sequence, message.data)
+        except (_LibMcapError, ValueError, EOFError) as e:
+            raise McapIOError(f"{path}: corrupt MCAP ({e})") from e
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
+    """All metadata records of an MCAP by name (a later record of the same name wins)."""
+    path, f = _open(path)
+    with f:
+        try:
+            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+        except (_LibMcapError, ValueError, EOFError) as e:
+            raise McapIOError(f"{path}: corrupt MCAP metadata ({e})") from e

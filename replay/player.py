@@ -1,0 +1,328 @@
+"""`emiff replay IN.mcap`: publish an MCAP's topics as live ROS 2 topics, with the recorded timing.
+
+Messages go out as the raw CDR bytes of the file (publisher.publish(bytes), spec/ros2_from_pypi.md §6),
+in file order (the converter's order: pairs in data_info order, each pair sorted by log time), at
+log-time spacing divided by --rate. Publishers are RELIABLE (replay/qos.py), and before the first
+message the player waits (up to --wait-subscribers) until every publisher has a matched reader, so no
+frame is lost to discovery. --lock-step TOPIC waits after each vehicle image for the response with that
+image's stamp (the vehicle node's detections), counting timeouts; the clock is paused while waiting.
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+from replay.convert import VEHICLE_IMAGE
+from replay.mcap_io import McapIOError, RawMessage, iter_raw, message_stamp_ns, msg_class, read_summary
+
+DEFAULT_LOCK_TYPE = "visualization_msgs/msg/MarkerArray"
+_LOOP_GAP_NS = 100_000_000  # gap between passes when the file has < 2 vehicle frames (DAIR-V2X: 10 Hz)
+
+
+@dataclass
+class PlayOptions:
+    rate: float = 1.0
+    loop: bool = False
+    start_s: float = 0.0
+    limit: int | None = None            # vehicle frames (pairs) in total, over all passes
+    clock: bool = False
+    lock_step: str | None = None
+    lock_type: str = DEFAULT_LOCK_TYPE
+    lock_timeout_s: float = 5.0
+    wait_subscribers_s: float = 5.0
+    topics: list[str] | None = None
+    restamp: bool = False
+
+
+@dataclass
+class PlayStats:
+    published: Counter = field(default_factory=Counter)
+    vehicle_frames: int = 0
+    passes: int = 0
+    lock_waits: int = 0
+    lock_timeouts: int = 0
+    lock_stale: int = 0                 # responses whose stamp was not the awaited one (late answers)
+    elapsed_s: float = 0.0
+
+    def line(self) -> str:
+        return (f"replay summary: messages={sum(self.published.values())} vehicle_frames={self.vehicle_frames} "
+                f"passes={self.passes} lock_waits={self.lock_waits} lock_timeouts={self.lock_timeouts} "
+                f"lock_stale={self.lock_stale} elapsed_s={self.elapsed_s:.2f}")
+
+
+def restamp_cdr(data: bytes, stamp_ns: int) -> bytes:
+    """Overwrite header.stamp of a CDR message whose FIRST field is a std_msgs/Header.
+
+    The 4-byte encapsulation header comes first (byte 1: 0x01 little endian, 0x00 big endian), then
+    int32 sec and uint32 nanosec at payload offsets 0 and 4, already aligned (spec/ros2_from_pypi.md §5).
+    Patching 8 bytes avoids a deserialise/serialise round trip of a 6 MB image.
+    """
+    order = "little" if data[1] & 1 else "big"
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    return data[:4] + sec.to_bytes(4, order, signed=True) + nsec.to_bytes(4, order) + data[12:]
+
+
+class _Restamper:
+    """Per-type restamping: byte patch for header-first types, a round trip for MarkerArray's markers."""
+
+    def __init__(self, type_name: str):
+        self.cls = msg_class(type_name)
+        fields = list(self.cls.get_fields_and_field_types().items())
+        self.header_first = bool(fields) and fields[0] == ("header", "std_msgs/Header")
+        self.markers = type_name == "visualization_msgs/msg/MarkerArray"
+
+    def __call__(self, data: bytes, stamp_ns: int) -> bytes:
+        if self.header_first:
+            return restamp_cdr(data, stamp_ns)
+        if self.markers:
+            from rclpy.serialization import deserialize_message, serialize_message
+            from msg_codec.camera import ns_to_stamp
+            msg = deserialize_message(data, self.cls)
+            for m in msg.markers:
+                m.header.stamp = ns_to_stamp(stamp_ns)
+            return serialize_message(msg)
+        return data  # no stamp to rewrite
+
+
+class _LockStep:
+    """Waits for the response (on `topic`) that carries a given stamp."""
+
+    def __init__(self, node, topic: str, type_name: str):
+        from replay.qos import DETECTIONS
+        self._cond = threading.Condition()
+        self._stamps: deque[int | None] = deque()
+        node.create_subscription(msg_class(type_name), topic, self._on_msg, DETECTIONS)
+
+    def _on_msg(self, msg) -> None:
+        with self._cond:
+            self._stamps.append(message_stamp_ns(msg))
+            self._cond.notify_all()
+
+    def wait(self, stamp_ns: int, timeout_s: float, stop: threading.Event, stats: PlayStats) -> bool:
+        """True when the response came; a response without a stamp counts as the awaited one."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not stop.is_set():
+                while self._stamps:
+                    got = self._stamps.popleft()
+                    if got is None or got == stamp_ns:
+                        return True
+                    stats.lock_stale += 1
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(min(left, 0.05))
+        return False
+
+
+class Player:
+    def __init__(self, node, path: str, opts: PlayOptions, stop: threading.Event):
+        from replay.convert import METADATA_PAIRS
+        from replay.mcap_io import read_metadata
+        from replay.qos import CLOCK, REPLAY_PUB
+        self.node, self.path, self.opts, self.stop = node, path, opts, stop
+        self.summary = read_summary(path)
+        types = self.summary.topic_types()
+        missing = [t for t in (opts.topics or []) if t not in types]
+        if missing:
+            raise McapIOError(f"{path}: no topic {', '.join(missing)}; it has {', '.join(sorted(types))}")
+        self.topics = [t for t in types if opts.topics is None or t in opts.topics]
+        self.grouped = METADATA_PAIRS in read_metadata(path)  # converter file: sequence = pair index
+        self.pubs = {t: node.create_publisher(msg_class(types[t]), t, REPLAY_PUB) for t in self.topics}
+        self.restampers = {t: _Restamper(types[t]) for t in self.topics} if opts.restamp else {}
+        self.clock_pub = None
+        if opts.clock:
+            from rosgraph_msgs.msg import Clock
+            self.clock_pub = node.create_publisher(Clock, "/clock", CLOCK)
+        self.lock = _LockStep(node, opts.lock_step, opts.lock_type) if opts.lock_step else None
+        self.stats = PlayStats()
+
+    def wait_for_subscribers(self) -> None:
+        """Until every publisher has a matched reader (or the timeout): nothing lost to discovery."""
+        deadline = time.monotonic() + self.opts.wait_subscribers_s
+        pubs = list(self.pubs.values()) + ([self.clock_pub] if self.clock_pub else [])
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            if all(p.get_subscription_count() > 0 for p in pubs):
+                return
+            self.stop.wait(0.05)
+        lonely = [p.topic_name for p in pubs if p.get_subscription_count() == 0]
+        if lonely and self.opts.wait_subscribers_s > 0:
+            self.node.get_logger().info(f"no subscriber after {self.opts.wait_subscribers_s:.1f} s on {', '.join(lonely)}")
+
+    def _pass_span_ns(self, first_ns: int) -> int:
+        """Log time one pass lasts, plus one frame gap, so that looped passes keep the frame rate."""
+        n_vehicle = next((c.count for c in self.summary.channels if c.topic == VEHICLE_IMAGE), 0)
+        span = max(self.summary.end_ns - first_ns, 0)
+        gap = span // (n_vehicle - 1) if n_vehicle > 1 else _LOOP_GAP_NS
+        return span + max(gap, 1)
+
+    def run(self) -> PlayStats:
+        self.wait_for_subscribers()
+        start_ns = self.summary.start_ns + int(self.opts.start_s * 1e9)
+        pass_span = self._pass_span_ns(start_ns)
+        t0_wall = time.monotonic_ns()
+        while not self.stop.is_set() and not self._limit_reached():
+            offset = self.stats.passes * pass_span  # log-time offset of this pass
+            t0_wall = self._play_pass(start_ns, offset, t0_wall)
+            self.stats.passes += 1
+            if not self.opts.loop or self.stats.vehicle_frames == 0:
+                break
+        return self.stats
+
+    def _limit_reached(self) -> bool:
+        return self.opts.limit is not None and self.stats.vehicle_frames >= self.opts.limit
+
+    def _play_pass(self, start_ns: int, offset_ns: int, t0_wall: int) -> int:
+        """One pass over the file; returns the (possibly shifted by lock-step pauses) wall anchor."""
+        first_seq = None
+        remaining = None if self.opts.limit is None else self.opts.limit - self.stats.vehicle_frames
+        last_clock = None
+        for msg in iter_raw(self.path, self.topics):
+            if self.stop.is_set():
+                break
+            if msg.log_time_ns < start_ns:
+                continue
+            first_seq = msg.sequence if first_seq is None else first_seq
+            if remaining is not None and not self._within_limit(msg, first_seq, remaining):
+                if self.grouped:
+                    break  # converter files keep a pair's messages together: nothing more to play
+                continue
+            t_log = msg.log_time_ns + offset_ns
+            target = t0_wall + int((t_log - start_ns) / self.opts.rate)
+            self._sleep_until(target)
+            if self.stop.is_set():
+                break
+            if self.clock_pub is not None and t_log != last_clock:
+                self._publish_clock(t_log)
+                last_clock = t_log
+            sent_stamp = self._publish(msg)
+            if msg.topic == VEHICLE_IMAGE:
+                self.stats.vehicle_frames += 1
+                if self.lock is not None:
+                    t0_wall += self._lock_wait(sent_stamp)
+        return t0_wall
+
+    def _within_limit(self, msg: RawMessage, first_seq: int, remaining: int) -> bool:
+        """Converter files: the pair index (sequence) decides. Others: stop at the vehicle frame after the last."""
+        if self.grouped:
+            return msg.sequence - first_seq < remaining
+        if msg.topic == VEHICLE_IMAGE:
+            return self.stats.vehicle_frames < self.opts.limit
+        return not self._limit_reached()
+
+    def _sleep_until(self, target_ns: int) -> None:
+        while not self.stop.is_set():
+            left = (target_ns - time.monotonic_ns()) / 1e9
+            if left <= 0:
+                return
+            self.stop.wait(min(left, 0.05))
+
+    def _publish(self, msg: RawMessage) -> int:
+        """Publish the raw bytes (restamped when asked); returns the stamp that went out."""
+        data = msg.data
+        stamp = msg.log_time_ns
+        if self.opts.restamp:
+            stamp = time.time_ns()  # publish wall time: receivers measure latency against it
+            data = self.restampers[msg.topic](data, stamp)
+        self.pubs[msg.topic].publish(data)
+        self.stats.published[msg.topic] += 1
+        return stamp
+
+    def _publish_clock(self, t_ns: int) -> None:
+        from rosgraph_msgs.msg import Clock
+        from msg_codec.camera import ns_to_stamp
+        self.clock_pub.publish(Clock(clock=ns_to_stamp(t_ns)))
+
+    def _lock_wait(self, stamp_ns: int) -> int:
+        """Wait for the response to the vehicle frame just sent; returns the nanoseconds spent waiting."""
+        t = time.monotonic_ns()
+        self.stats.lock_waits += 1
+        if not self.lock.wait(stamp_ns, self.opts.lock_timeout_s, self.stop, self.stats) and not self.stop.is_set():
+            self.stats.lock_timeouts += 1
+            self.node.get_logger().warning(
+                f"lock-step: no {self.opts.lock_step} for stamp {stamp_ns} within {self.opts.lock_timeout_s:.2f} s "
+                f"({self.stats.lock_timeouts} timeouts so far)")
+        return time.monotonic_ns() - t
+
+    def flush(self, timeout_s: float = 2.0) -> None:
+        """Let RELIABLE readers acknowledge the last samples before the publishers go away."""
+        from rclpy.duration import Duration
+        for p in self.pubs.values():
+            p.wait_for_all_acked(Duration(nanoseconds=int(timeout_s * 1e9)))
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="emiff replay", description=__doc__.split("\n")[0])
+    p.add_argument("mcap", help="input .mcap (from emiff convert or emiff record)")
+    p.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1.0)")
+    p.add_argument("--loop", action="store_true", help="start again at the end")
+    p.add_argument("--start", type=float, default=0.0, help="skip the first SEC seconds of log time")
+    p.add_argument("--limit", type=int, default=None, help="stop after N vehicle frames (pairs), all passes counted")
+    p.add_argument("--clock", action="store_true", help="publish /clock (rosgraph_msgs/Clock) with the log time")
+    p.add_argument("--lock-step", default=None, metavar="TOPIC", help="after each vehicle image wait for TOPIC")
+    p.add_argument("--lock-type", default=DEFAULT_LOCK_TYPE, help=f"type of the lock-step topic ({DEFAULT_LOCK_TYPE})")
+    p.add_argument("--lock-timeout", type=float, default=5.0, help="seconds to wait per frame (default 5)")
+    p.add_argument("--wait-subscribers", type=float, default=5.0,
+                   help="seconds to wait for a matched reader on every topic before starting (default 5)")
+    p.add_argument("--topics", nargs="+", default=None, help="only these topics")
+    p.add_argument("--restamp", action="store_true", help="header.stamp := publish wall time (latency benchmarks)")
+    return p
+
+
+def _options(a: argparse.Namespace) -> PlayOptions:
+    for name, value, ok in (("--rate", a.rate, a.rate > 0), ("--start", a.start, a.start >= 0),
+                            ("--limit", a.limit, a.limit is None or a.limit > 0),
+                            ("--lock-timeout", a.lock_timeout, a.lock_timeout > 0),
+                            ("--wait-subscribers", a.wait_subscribers, a.wait_subscribers >= 0)):
+        if not ok:
+            raise ValueError(f"{name} {value}: expected a positive number")
+    return PlayOptions(rate=a.rate, loop=a.loop, start_s=a.start, limit=a.limit, clock=a.clock,
+                       lock_step=a.lock_step, lock_type=a.lock_type, lock_timeout_s=a.lock_timeout,
+                       wait_subscribers_s=a.wait_subscribers, topics=a.topics, restamp=a.restamp)
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
+    try:
+        opts = _options(a)
+        if opts.lock_step:
+            msg_class(opts.lock_type)
+    except (ValueError, McapIOError) as e:
+        print(f"emiff replay: {e}", file=sys.stderr)
+        return 2
+    from msg_codec.ros_env import use_shm_profile
+    use_shm_profile()  # before rclpy.init: Fast DDS reads the profile when the participant is made
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)  # our handlers: exit 0 on SIGINT/SIGTERM
+    node = rclpy.create_node("emiff_replay")
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    try:
+        player = Player(node, a.mcap, opts, stop)
+        spinner.start()
+        t0 = time.monotonic()
+        stats = player.run()
+        player.flush()
+        stats.elapsed_s = time.monotonic() - t0
+    except McapIOError as e:
+        print(f"emiff replay: {e}", file=sys.stderr)
+        return 2
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    for topic, n in sorted(stats.published.items()):
+        print(f"  {topic:<42} {n:>7}")
+    print(stats.line(), flush=True)
+    return 0

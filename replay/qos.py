@@ -1,0 +1,45 @@
+"""Named QoS profiles of the project (STYLE.md §9: QoS profiles are named constants).
+
+Replay publishers are RELIABLE: a RELIABLE writer matches both RELIABLE and BEST_EFFORT readers, and with
+the big-SHM Fast DDS profile it delivered every 6 MB frame at 10-30 Hz (spec/ros2_from_pypi.md §3).
+Node inputs are RELIABLE too, so a lock-step replay (ARCHITECTURE.md §1: online AP == offline AP) never
+loses a frame to a full history. Tools that listen to someone else's topic (record, topic hz/bw/echo)
+copy the publishers' reliability and durability instead (`matching_subscription_qos`), as rosbag2 does.
+"""
+from __future__ import annotations
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+# /vehicle/*, /infrastructure/camera/*, /ground_truth/boxes as published by `emiff replay`.
+REPLAY_PUB = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                        reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+# Camera, camera_info and pose subscriptions of the two nodes.
+SENSOR_SUB = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                        reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+# /infrastructure/emiff/feature: small frames (tens of KB), every one counts for the fused result.
+FEATURE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+# /vehicle/emiff/detections (one array per vehicle frame; replay --lock-step waits on it).
+DETECTIONS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                        reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+# /diagnostics.
+DIAGNOSTICS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                         reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+# /clock: rclpy's TimeSource subscribes BEST_EFFORT depth 1; a RELIABLE writer matches it as well.
+CLOCK = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                   reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
+def matching_subscription_qos(publisher_qos: list[QoSProfile], depth: int = 100) -> QoSProfile:
+    """A reader QoS that matches every given writer: RELIABLE only if all writers are RELIABLE,
+    TRANSIENT_LOCAL only if all are (a RELIABLE reader does not match a BEST_EFFORT writer)."""
+    reliable = bool(publisher_qos) and all(q.reliability == ReliabilityPolicy.RELIABLE for q in publisher_qos)
+    latched = bool(publisher_qos) and all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in publisher_qos)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)

@@ -1,0 +1,156 @@
+"""`emiff record TOPIC... -o OUT.mcap`: raw subscriptions written to an MCAP (ARCHITECTURE.md §4 profile).
+
+Types come from the ROS graph (the recorder waits until each topic has a publisher), schema text from
+msg_codec.schema. Subscriptions are raw (exact wire bytes, STYLE.md), with the publishers' reliability and
+durability (replay/qos.py). log_time = the message's stamp (header.stamp, or the first marker's for a
+MarkerArray, read from a deserialised copy) else the receive time; publish_time = receive time.
+The file is finalised on Ctrl-C/SIGTERM too: a recorder keeps what it got (OUT.partial, then rename).
+
+Library use (the demo records inputs, features, detections and GT into one MCAP):
+    writer = McapWriter(out); rec = Recorder(node, writer, topics)   # then spin node; writer.close()
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+
+from replay.mcap_io import McapIOError, McapWriter, message_stamp_ns, msg_class
+
+# Nodes that are always present and never recorded unless named: discovery noise.
+_GRAPH_NOISE = ("/rosout", "/parameter_events")
+
+
+class RecordError(Exception):
+    """Recording could not start (topic never seen, ambiguous type); the message says which topic."""
+
+
+def discover_types(node, topics: list[str], timeout_s: float, stop: threading.Event | None = None) -> dict[str, str]:
+    """Wait until every topic has a publisher in the graph; returns topic -> 'pkg/msg/Type'."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        graph = {name: types for name, types in node.get_topic_names_and_types()}
+        if all(t in graph and node.count_publishers(t) > 0 for t in topics):
+            break
+        if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
+            missing = [t for t in topics if t not in graph or node.count_publishers(t) == 0]
+            seen = sorted(n for n in graph if n not in _GRAPH_NOISE)
+            raise RecordError(f"topic(s) {', '.join(missing)} have no publisher after {timeout_s:.1f} s; "
+                              f"topics seen: {', '.join(seen) or 'none'}")
+        time.sleep(0.05)
+    out = {}
+    for t in topics:
+        if len(graph[t]) != 1:
+            raise RecordError(f"topic {t} is published with several types {graph[t]}; expected one")
+        out[t] = graph[t][0]
+        msg_class(out[t])  # importable and well-formed, or a clear error now
+    return out
+
+
+class Recorder:
+    """Raw subscriptions on `node` for `topics`, each message written to `writer` as it arrives."""
+
+    def __init__(self, node, writer: McapWriter, topics: list[str], discover_timeout_s: float = 10.0,
+                 depth: int = 100, stop: threading.Event | None = None):
+        from replay.qos import matching_subscription_qos
+        self.writer = writer
+        self.counts: Counter[str] = Counter()
+        self._lock = threading.Lock()  # a multi-threaded executor may run two callbacks at once
+        self.types = discover_types(node, list(topics), discover_timeout_s, stop)
+        self._subs = []
+        for topic, type_name in self.types.items():
+            qos = matching_subscription_qos([i.qos_profile for i in node.get_publishers_info_by_topic(topic)], depth)
+            cls = msg_class(type_name)
+            self._subs.append(node.create_subscription(
+                cls, topic, self._callback(topic, type_name, cls), qos, raw=True))
+            writer.channel(topic, type_name)  # channel registered even if nothing arrives
+
+    def _callback(self, topic: str, type_name: str, cls: type):
+        from rclpy.serialization import deserialize_message
+
+        def on_message(data: bytes) -> None:
+            receive_ns = time.time_ns()
+            stamp = message_stamp_ns(deserialize_message(data, cls))
+            with self._lock:
+                self.writer.write(topic, type_name, data, receive_ns if stamp is None else stamp, receive_ns)
+                self.counts[topic] += 1
+        return on_message
+
+
+def record(topics: list[str], out: str, duration_s: float | None = None, count: int | None = None,
+           count_topic: str | None = None, discover_timeout_s: float = 10.0,
+           stop: threading.Event | None = None, metadata: dict[str, dict[str, str]] | None = None) -> Counter:
+    """Record in this process (rclpy must be initialised). Stops on `stop`, after `duration_s`, or when
+    `count` messages arrived on `count_topic` (on every topic when count_topic is None)."""
+    import rclpy
+    stop = stop or threading.Event()
+    node = rclpy.create_node("emiff_record")
+    writer = McapWriter(out, library="emiff record")
+    try:
+        try:
+            rec = Recorder(node, writer, topics, discover_timeout_s, stop=stop)
+        except BaseException:
+            writer.abort()  # nothing recorded yet: leave no file
+            raise
+        for name, data in (metadata or {}).items():
+            writer.add_metadata(name, data)
+        t_end = None if duration_s is None else time.monotonic() + duration_s
+        watched = [count_topic] if count_topic else list(rec.types)
+        while not stop.is_set():
+            rclpy.spin_once(node, timeout_sec=0.05)
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+            if count is not None and all(rec.counts[t] >= count for t in watched):
+                break
+        writer.close()
+        return rec.counts
+    finally:
+        writer.abort()  # no-op after close(); drops the partial only when close() was never reached
+        node.destroy_node()
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="emiff record", description=__doc__.split("\n")[0])
+    p.add_argument("topics", nargs="+", help="topics to record")
+    p.add_argument("-o", "--output", required=True, help="output .mcap")
+    p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
+    p.add_argument("--count", type=int, default=None, help="stop after N messages (on --count-topic, else on each)")
+    p.add_argument("--count-topic", default=None, help="the topic --count counts")
+    p.add_argument("--discover-timeout", type=float, default=10.0, help="seconds to wait for each topic (default 10)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
+    if a.count_topic is not None and a.count_topic not in a.topics:
+        print(f"emiff record: --count-topic {a.count_topic} is not among the recorded topics", file=sys.stderr)
+        return 2
+    for name, v in (("--duration", a.duration), ("--count", a.count), ("--discover-timeout", a.discover_timeout)):
+        if v is not None and v <= 0:
+            print(f"emiff record: {name} {v}: expected a positive number", file=sys.stderr)
+            return 2
+    from msg_codec.ros_env import use_shm_profile
+    use_shm_profile()  # before rclpy.init (spec/ros2_from_pypi.md §3)
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())  # finalise the file, exit 0
+    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
+    args_meta = {"topics": " ".join(a.topics), "duration": str(a.duration or ""), "count": str(a.count or ""),
+                 "count_topic": a.count_topic or ""}
+    try:
+        counts = record(a.topics, a.output, a.duration, a.count, a.count_topic, a.discover_timeout, stop,
+                        metadata={"emiff.record": args_meta})
+    except (RecordError, McapIOError) as e:
+        print(f"emiff record: {e}", file=sys.stderr)
+        return 2
+    finally:
+        rclpy.try_shutdown()
+    for topic in a.topics:
+        print(f"  {topic:<42} {counts[topic]:>7}")
+    print(f"record summary: messages={sum(counts.values())} file={a.output}", flush=True)
+    return 0

@@ -1,0 +1,241 @@
+"""`emiff topic list|hz|bw|echo`: small equivalents of `ros2 topic` (ros2cli is not on PyPI,
+spec/ros2_from_pypi.md §7).
+
+  list              topic names and types
+  hz TOPIC          receive rate; min/max/std of the inter-arrival times over a window
+  bw TOPIC          EXACT serialised bytes per message (raw subscription: the CDR as on the wire,
+                    = len(serialize_message(msg))), mean/min/max per message and bytes/s
+  echo TOPIC        MarkerArray as a table of boxes; other types as a short field summary
+
+hz/bw/echo end by themselves with --count N or --duration S and then print one `... summary:` line.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+import time
+
+from replay.mcap_io import McapIOError, msg_class
+
+
+def _stats(values: list[float]) -> tuple[float, float, float, float]:
+    """mean, min, max, population std of a non-empty list."""
+    n = len(values)
+    mean = sum(values) / n
+    return mean, min(values), max(values), math.sqrt(sum((v - mean) ** 2 for v in values) / n)
+
+
+class _Tool:
+    """Subscribe to one topic (type from the graph, publishers' QoS) and count/stop as asked."""
+
+    def __init__(self, node, topic: str, count: int | None, duration_s: float | None, discover_s: float, raw: bool):
+        from replay.qos import matching_subscription_qos
+        from replay.record import discover_types
+        self.node, self.topic, self.count, self.duration_s = node, topic, count, duration_s
+        self.type_name = discover_types(node, [topic], discover_s)[topic]
+        self.cls = msg_class(self.type_name)
+        qos = matching_subscription_qos([i.qos_profile for i in node.get_publishers_info_by_topic(topic)])
+        self.received = 0
+        node.create_subscription(self.cls, topic, self._on_message, qos, raw=raw)
+
+    def _on_message(self, msg) -> None:
+        self.received += 1
+        self.handle(msg, time.monotonic())
+
+    def handle(self, msg, t: float) -> None:
+        raise NotImplementedError
+
+    def report(self) -> None:
+        """Periodic line while running (once a second)."""
+
+    def spin(self, stop: threading.Event) -> None:
+        import rclpy
+        t_end = None if self.duration_s is None else time.monotonic() + self.duration_s
+        next_report = time.monotonic() + 1.0
+        while not stop.is_set():
+            rclpy.spin_once(self.node, timeout_sec=0.05)
+            now = time.monotonic()
+            if (self.count is not None and self.received >= self.count) or (t_end is not None and now >= t_end):
+                return
+            if now >= next_report:
+                self.report()
+                next_report = now + 1.0
+
+
+class _Hz(_Tool):
+    def __init__(self, *args, window: int = 100, **kw):
+        super().__init__(*args, **kw)
+        self.window = window
+        self.times: list[float] = []
+
+    def handle(self, _data: bytes, t: float) -> None:
+        self.times = (self.times + [t])[-(self.window + 1):]  # window deltas need window + 1 times
+
+    def _line(self) -> str | None:
+        if len(self.times) < 2:
+            return None
+        deltas = [b - a for a, b in zip(self.times, self.times[1:])]
+        mean, lo, hi, std = _stats(deltas)
+        return (f"rate_hz={1.0 / mean:.3f} min_s={lo:.4f} max_s={hi:.4f} std_s={std:.4f} "
+                f"window={len(deltas)}")
+
+    def report(self) -> None:
+        line = self._line()
+        print(line if line else f"{self.topic}: waiting for 2 messages", flush=True)
+
+    def summary(self) -> str:
+        return f"hz summary: topic={self.topic} messages={self.received} {self._line() or 'rate_hz=nan'}"
+
+
+class _Bw(_Tool):
+    def __init__(self, *args, each: bool = False, **kw):
+        super().__init__(*args, **kw)
+        self.each = each
+        self.sizes: list[int] = []
+        self.times: list[float] = []
+
+    def handle(self, data: bytes, t: float) -> None:
+        self.sizes.append(len(data))  # raw=True: the serialised CDR, encapsulation header included
+        self.times.append(t)
+        if self.each:
+            print(f"msg {len(self.sizes)}: {len(data)} B", flush=True)
+
+    def _line(self) -> str:
+        if not self.sizes:
+            return "mean_B=nan min_B=0 max_B=0 bytes_per_s=nan"
+        mean, lo, hi, _ = _stats([float(s) for s in self.sizes])
+        span = self.times[-1] - self.times[0]
+        # bytes/s over the inter-arrival span: every message but the first arrived within it
+        rate = sum(self.sizes[1:]) / span if span > 0 else float("nan")
+        return f"mean_B={mean:.1f} min_B={int(lo)} max_B={int(hi)} bytes_per_s={rate:.1f}"
+
+    def report(self) -> None:
+        print(f"{self.topic}: {self._line()}", flush=True)
+
+    def summary(self) -> str:
+        return f"bw summary: topic={self.topic} messages={len(self.sizes)} total_B={sum(self.sizes)} {self._line()}"
+
+
+def _field_summary(msg, depth: int = 0, max_depth: int = 2) -> list[str]:
+    """One line per field; sequences as their length (and values when short), nested messages indented."""
+    lines = []
+    pad = "  " * depth
+    for name in msg.get_fields_and_field_types():
+        v = getattr(msg, name)
+        if hasattr(v, "get_fields_and_field_types"):
+            if name == "stamp" or (hasattr(v, "sec") and hasattr(v, "nanosec")):
+                lines.append(f"{pad}{name}: {int(v.sec) * 1_000_000_000 + int(v.nanosec)} ns")
+            elif depth < max_depth:
+                lines.append(f"{pad}{name}:")
+                lines.extend(_field_summary(v, depth + 1, max_depth))
+            else:
+                lines.append(f"{pad}{name}: <{type(v).__name__}>")
+        elif isinstance(v, (bytes, str)):
+            lines.append(f"{pad}{name}: {v[:60]!r}{'...' if len(v) > 60 else ''} ({len(v)} {'B' if isinstance(v, bytes) else 'chars'})")
+        elif hasattr(v, "__len__"):
+            items = list(v[:12]) if len(v) <= 12 else None
+            shown = "[" + ", ".join(f"{float(x):.6g}" if isinstance(x, (int, float)) else type(x).__name__
+                                    for x in items) + "]" if items is not None else ""
+            lines.append(f"{pad}{name}: <{len(v)} items> {shown}".rstrip())
+        else:
+            lines.append(f"{pad}{name}: {v}")
+    return lines
+
+
+def _box_table(msg) -> list[str]:
+    from msg_codec.markers import marker_array_to_boxes
+    boxes, scores, stamp_ns = marker_array_to_boxes(msg)  # (N, 7), (N,)
+    frame = msg.markers[0].header.frame_id
+    lines = [f"stamp {stamp_ns} ns, frame {frame}, {len(boxes)} boxes",
+             f"{'rank':>4} {'x':>9} {'y':>9} {'z':>8} {'l':>7} {'w':>7} {'h':>7} {'yaw_deg':>8} {'score':>7}"]
+    for rank, (b, s) in enumerate(zip(boxes, scores)):
+        x, y, z, l, w, h, yaw = b
+        lines.append(f"{rank:>4} {x:9.3f} {y:9.3f} {z:8.3f} {l:7.3f} {w:7.3f} {h:7.3f} "
+                     f"{math.degrees(yaw):8.2f} {s:7.4f}")
+    return lines
+
+
+class _Echo(_Tool):
+    def handle(self, msg, _t: float) -> None:
+        from msg_codec.errors import CodecError
+        lines = [f"--- {self.topic} [{self.type_name}] #{self.received}"]
+        if self.type_name == "visualization_msgs/msg/MarkerArray":
+            try:
+                lines += _box_table(msg)
+            except CodecError as e:  # not our box encoding: show the fields instead
+                lines += [f"(not a box array: {e})"] + _field_summary(msg, max_depth=1)
+        else:
+            lines += _field_summary(msg)
+        print("\n".join(lines), flush=True)
+
+    def summary(self) -> str:
+        return f"echo summary: topic={self.topic} messages={self.received}"
+
+
+def _list(node, wait_s: float) -> None:
+    time.sleep(wait_s)  # discovery runs in Fast DDS threads; the graph fills while we wait
+    for name, types in sorted(node.get_topic_names_and_types()):
+        print(f"{name} [{', '.join(types)}]")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="emiff topic", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    ls = sub.add_parser("list", help="topic names and types")
+    ls.add_argument("--wait", type=float, default=1.0, help="seconds of discovery before listing (default 1)")
+    for name, text in (("hz", "receive rate"), ("bw", "exact bytes per message"), ("echo", "print messages")):
+        s = sub.add_parser(name, help=text)
+        s.add_argument("topic")
+        s.add_argument("--count", type=int, default=None, help="stop after N messages")
+        s.add_argument("--duration", type=float, default=None, help="stop after S seconds")
+        s.add_argument("--discover-timeout", type=float, default=10.0, help="seconds to wait for the topic")
+        if name == "hz":
+            s.add_argument("--window", type=int, default=100, help="deltas in the statistics window (default 100)")
+        if name == "bw":
+            s.add_argument("--each", action="store_true", help="print the size of every message")
+    return p
+
+
+def _make_tool(a: argparse.Namespace, node):
+    common = (node, a.topic, a.count, a.duration, a.discover_timeout)
+    if a.cmd == "hz":
+        return _Hz(*common, raw=True, window=a.window)
+    if a.cmd == "bw":
+        return _Bw(*common, raw=True, each=a.each)
+    return _Echo(*common, raw=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
+    for name in ("count", "duration", "window"):
+        v = getattr(a, name, None)
+        if v is not None and v <= 0:
+            print(f"emiff topic {a.cmd}: --{name} {v}: expected a positive number", file=sys.stderr)
+            return 2
+    from msg_codec.ros_env import use_shm_profile
+    use_shm_profile()  # before rclpy.init (spec/ros2_from_pypi.md §3)
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    from replay.record import RecordError
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("emiff_topic")
+    try:
+        if a.cmd == "list":
+            _list(node, a.wait)
+            return 0
+        tool = _make_tool(a, node)
+        tool.spin(stop)
+        print(tool.summary(), flush=True)
+        return 0
+    except (RecordError, McapIOError) as e:
+        print(f"emiff topic {a.cmd}: {e}", file=sys.stderr)
+        return 2
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()

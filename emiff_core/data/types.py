@@ -48,3 +48,13 @@ class PairSample:
     def E_i(self) -> np.ndarray:
         """(4,4) vehicle_lidar -> infrastructure camera (vehicle LiDAR -> world -> infra camera)."""
         return np.linalg.inv(self.infra_cam.T_world_cam) @ self.T_world_vehicle_lidar
+
+    @property
+    def P_v(self) -> np.ndarray:
+        """(3,4) projection of homogeneous vehicle_lidar points into the vehicle image: K_v · E_v[:3]."""
+        return self.vehicle_cam.K @ self.E_v[:3]
+
+    @property
+    def P_i(self) -> np.ndarray:
+        """(3,4) projection into the infrastructure image: K_i · E_i[:3] (spec/dair_v2x.md §3(b))."""
+        return self.infra_cam.K @ self.E_i[:3]

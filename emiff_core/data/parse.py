@@ -1,0 +1,180 @@
+"""Strict, one-line-error parsing of the untrusted values inside DAIR-V2X-C files.
+
+Numbers may be JSON numbers or strings (some releases store strings, spec/dair_v2x.md §2): every number
+goes through float(), never eval. Each helper takes the file path and the field name so that a failure
+becomes a DatasetError naming both (errors.py).
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from emiff_core.data.errors import DatasetError
+from emiff_core.geometry.transforms import make_T, nearest_rotation
+
+# A calibration rotation stored with 4 digits is off by ~1e-4; anything worse is not a rotation.
+_MAX_ROTATION_DEVIATION = 0.05
+
+
+def describe(value: object) -> str:
+    """A short description of a JSON value for error messages: its shape, type or (truncated) text."""
+    if isinstance(value, str):
+        text = value if len(value) <= 40 else value[:37] + "..."
+        return f"the string {text!r}"
+    if isinstance(value, bool) or value is None:
+        return json.dumps(value)
+    if isinstance(value, (int, float)):
+        return f"the number {value!r}"
+    if isinstance(value, dict):
+        return f"an object with keys {sorted(value)[:6]}"
+    if isinstance(value, list):
+        shape = nested_shape(value)
+        return "x".join(map(str, shape)) if shape else f"a ragged list of {len(value)}"
+    return type(value).__name__
+
+
+def nested_shape(value: list) -> tuple[int, ...] | None:
+    """Shape of a rectangular nested list ((2, 3) for [[1,2,3],[4,5,6]]), None if ragged."""
+    if not isinstance(value, list):
+        return ()
+    if not value:
+        return (0,)
+    inner = [nested_shape(v) for v in value]
+    if any(s is None or s != inner[0] for s in inner):
+        return None
+    return (len(value),) + inner[0]
+
+
+def read_json(path: Path, origin: str = "") -> object:
+    """Parse one file; `origin` says who referred to it (shown when it is missing)."""
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise DatasetError(path, "(file)", "an existing file" + (f" (named by {origin})" if origin else ""),
+                           "no such file") from None
+    except OSError as exc:
+        raise DatasetError(path, "(file)", "a readable file", exc.strerror or type(exc).__name__) from None
+    try:
+        return json.loads(data)
+    except json.JSONDecodeError as exc:
+        raise DatasetError(path, "(json)", "valid JSON", f"{exc.msg} at line {exc.lineno} column {exc.colno}") from None
+    except UnicodeDecodeError:
+        raise DatasetError(path, "(json)", "UTF-8 JSON text", "undecodable bytes") from None
+
+
+def read_json_list(path: Path, origin: str = "") -> list:
+    obj = read_json(path, origin)
+    if not isinstance(obj, list):
+        raise DatasetError(path, "(top level)", "a JSON list", describe(obj))
+    return obj
+
+
+def read_json_dict(path: Path, origin: str = "") -> dict:
+    obj = read_json(path, origin)
+    if not isinstance(obj, dict):
+        raise DatasetError(path, "(top level)", "a JSON object", describe(obj))
+    return obj
+
+
+def field(obj: dict, key: str, path: Path, prefix: str = "") -> object:
+    """obj[key], or a DatasetError naming `prefix + key`."""
+    if not isinstance(obj, dict):
+        raise DatasetError(path, prefix.rstrip(".") or "(top level)", "a JSON object", describe(obj))
+    if key not in obj:
+        raise DatasetError(path, prefix + key, "the key to be present", "no such key")
+    return obj[key]
+
+
+def text(value: object, path: Path, name: str) -> str:
+    if not isinstance(value, str):
+        raise DatasetError(path, name, "a string", describe(value))
+    return value
+
+
+def number(value: object, path: Path, name: str) -> float:
+    """A finite float from a JSON number or a numeric string."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise DatasetError(path, name, "a number", describe(value))
+    try:
+        out = float(value)
+    except ValueError:
+        raise DatasetError(path, name, "a number", describe(value)) from None
+    if not math.isfinite(out):
+        raise DatasetError(path, name, "a finite number", describe(value))
+    return out
+
+
+def number_or_zero(value: object, path: Path, name: str) -> float:
+    """As number(), but "" means 0 (empty system-error deltas, spec/dair_v2x.md §2 and §8)."""
+    if isinstance(value, str) and not value.strip():
+        return 0.0
+    return number(value, path, name)
+
+
+def matrix(value: object, rows: int, cols: int, path: Path, name: str) -> np.ndarray:
+    """(rows, cols) float64 from a nested list of numbers."""
+    shape = nested_shape(value) if isinstance(value, list) else None
+    if shape != (rows, cols):
+        raise DatasetError(path, name, f"a {rows}x{cols} list of numbers", describe(value))
+    return np.array([[number(v, path, f"{name}[{r}][{c}]") for c, v in enumerate(row)]
+                     for r, row in enumerate(value)], dtype=np.float64)
+
+
+def flat(value: object, n: int, path: Path, name: str) -> np.ndarray:
+    """(n,) float64 from a flat list of n numbers."""
+    if not isinstance(value, list) or nested_shape(value) != (n,):
+        raise DatasetError(path, name, f"a list of {n} numbers", describe(value))
+    return np.array([number(v, path, f"{name}[{i}]") for i, v in enumerate(value)], dtype=np.float64)
+
+
+def vector3(value: object, path: Path, name: str) -> np.ndarray:
+    """(3,) translation from [[x],[y],[z]] (the released form) or [x, y, z] (spec/dair_v2x.md §2)."""
+    shape = nested_shape(value) if isinstance(value, list) else None
+    if shape == (3, 1):
+        return matrix(value, 3, 1, path, name)[:, 0]
+    if shape == (3,):
+        return flat(value, 3, path, name)
+    raise DatasetError(path, name, "a 3x1 or 3 list of numbers", describe(value))
+
+
+def rotation(value: object, path: Path, name: str) -> np.ndarray:
+    """(3,3) proper rotation. Released rotations carry few digits, so they are orthonormalised here with
+    nearest_rotation (SVD), as ARCHITECTURE.md §3 asks; matrices far from a rotation are rejected."""
+    R = matrix(value, 3, 3, path, name)
+    deviation = float(np.abs(R.T @ R - np.eye(3)).max())
+    if deviation > _MAX_ROTATION_DEVIATION or np.linalg.det(R) <= 0:
+        raise DatasetError(path, name, "a rotation matrix (R^T R = I, det > 0)",
+                           f"max |R^T R - I| = {deviation:.3g}, det = {np.linalg.det(R):.3g}")
+    return nearest_rotation(R)
+
+
+def rigid(obj: object, path: Path, prefix: str = "") -> np.ndarray:
+    """(4,4) map p' = R p + t from {"rotation": 3x3, "translation": 3x1}; R orthonormalised (rotation())."""
+    R = rotation(field(obj, "rotation", path, prefix), path, prefix + "rotation")
+    t = vector3(field(obj, "translation", path, prefix), path, prefix + "translation")
+    return make_T(R, t)
+
+
+def stamp_us(value: object, path: Path, name: str) -> int:
+    """Integer microseconds from a string or number ("1626247179676000")."""
+    if isinstance(value, str):
+        try:
+            return int(value.strip())
+        except ValueError:
+            pass  # "1626247179676000.0" and the like go through float() below
+    out = number(value, path, name)
+    if out != int(out):
+        raise DatasetError(path, name, "an integer timestamp in microseconds", describe(value))
+    return int(out)
+
+
+def frame_id(rel_path: object, path: Path, name: str) -> str:
+    """The 6-digit frame id of an image/pcd path: `path[-10:-4]`, as the toolkit takes it (spec §1)."""
+    rel = text(rel_path, path, name)
+    fid = rel[-10:-4]
+    if len(rel) < 10 or not fid.isdigit() or len(fid) != 6:
+        raise DatasetError(path, name, "a path ending in a 6-digit id and a 4-character extension", describe(rel))
+    return fid

@@ -1,0 +1,146 @@
+"""Point-sampling voxel fusion (spec/emiff_model.md §6).
+
+Every voxel centre of a fixed grid in `vehicle_lidar` is projected into each camera with K·E, the
+image feature at that pixel is fetched (nearest, zeros outside), and the per-view volumes are averaged.
+
+Quirks of the official code kept on purpose (§6, §12):
+  * x has n_voxels[0] bins over [x0, x1], y n_voxels[1] over [y0, y1], z n_voxels[2] over [z0, z1]
+    (the paper's 248 x 288 x 12, "swapped" versus the nominal voxel size, but self-consistent);
+  * pixel coordinates are normalised by the PADDED image size, not the feature map size, and
+    grid_sample runs with align_corners=True;
+  * voxels behind a camera are sampled too (negative depth is not masked in sampling).
+The `mask` returned next to each volume (in the image and in front of the camera) is only used by the
+optional mask-aware fusion (ModelConfig.mask_aware_fusion); the paper's fusion is a plain mean.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from emiff_core.model.config import ModelConfig
+from emiff_core.model.views import ViewBatch
+
+# |depth| below this is treated as this (sign kept): exactly-zero depth would give inf/NaN pixels,
+# which grid_sample does not define; the official code never hits it with real calibrations.
+_MIN_ABS_DEPTH = 1e-5
+
+
+def bin_midpoints(lo: float, hi: float, n: int, device, dtype) -> Tensor:
+    """n bin midpoints over [lo, hi] (AlignedAnchor3DRangeGenerator with align_corner=False)."""
+    step = (hi - lo) / n
+    return lo + (torch.arange(n, device=device, dtype=dtype) + 0.5) * step
+
+
+def voxel_centers(cfg: ModelConfig, device: torch.device | str | None = None,
+                  dtype: torch.dtype = torch.float32) -> Tensor:
+    """Voxel centres in vehicle_lidar, (N, 3) with N = X*Y*Z, ordered z-major, then y, then x (§6).
+
+    Index of voxel (ix, iy, iz) is (iz * Y + iy) * X + ix.
+    """
+    x0, y0, z0, x1, y1, z1 = cfg.point_cloud_range
+    X, Y, Z = cfg.n_voxels
+    xs = bin_midpoints(x0, x1, X, device, dtype)
+    ys = bin_midpoints(y0, y1, Y, device, dtype)
+    zs = bin_midpoints(z0, z1, Z, device, dtype)
+    zz, yy, xx = torch.meshgrid(zs, ys, xs, indexing="ij")          # each (Z, Y, X)
+    return torch.stack([xx, yy, zz], dim=-1).reshape(-1, 3)          # (N, 3)
+
+
+def _check_view(feat: Tensor, view: ViewBatch) -> None:
+    if feat.dim() != 4:
+        raise ValueError(f"sample_view: feat must be (B, C, h, w), got shape {tuple(feat.shape)}")
+    B = feat.shape[0]
+    shapes = {"K": (B, 3, 3), "E": (B, 4, 4), "scale": (B, 2), "flip": (B,), "img_w": (B,)}
+    for name, want in shapes.items():
+        got = tuple(getattr(view, name).shape)
+        if got != want:
+            raise ValueError(f"sample_view: ViewBatch.{name} has shape {got}, expected {want} for batch {B}")
+    H_pad, W_pad = view.pad_hw
+    if H_pad <= 0 or W_pad <= 0:
+        raise ValueError(f"sample_view: ViewBatch.pad_hw {view.pad_hw} must be positive")
+
+
+def project_centers(points: Tensor, view: ViewBatch) -> tuple[Tensor, Tensor, Tensor]:
+    """Vehicle-lidar points (N, 3) -> pixel (u, v) in the resized, possibly flipped image, and depth.
+
+    Returns u (B, N), v (B, N), depth (B, N), following §6 steps 1-3.
+    """
+    B = view.K.shape[0]
+    dtype = points.dtype
+    # step 1: a flipped sample's boxes were mirrored (y -> -y); un-mirror the points before projecting
+    sign_y = 1.0 - 2.0 * view.flip.to(dtype)                         # (B,): -1 where flipped
+    pts = points.unsqueeze(0).expand(B, -1, -1)                      # (B, N, 3)
+    pts = torch.stack([pts[..., 0], pts[..., 1] * sign_y[:, None], pts[..., 2]], dim=-1)
+    # step 2: (K4 @ E) [p; 1]; K4 has K in [:3, :3] and a zero 4th column, so its first 3 rows are K @ E[:3]
+    P = view.K.to(dtype) @ view.E.to(dtype)[:, :3, :]               # (B, 3, 4)
+    cam = pts @ P[:, :, :3].transpose(1, 2) + P[:, None, :, 3]       # (B, N, 3)
+    depth = cam[..., 2]
+    safe = torch.where(depth.abs() < _MIN_ABS_DEPTH,
+                       torch.where(depth < 0, -_MIN_ABS_DEPTH, _MIN_ABS_DEPTH), depth)
+    # step 3: resize, then mirror u in the resized, unpadded image
+    sw, sh = view.scale[:, 0:1].to(dtype), view.scale[:, 1:2].to(dtype)
+    u = cam[..., 0] / safe * sw                                      # (B, N)
+    v = cam[..., 1] / safe * sh
+    img_w = view.img_w.to(dtype)[:, None]
+    u = torch.where(view.flip[:, None].bool(), img_w - u, u)
+    return u, v, depth
+
+
+def sample_view(feat: Tensor, view: ViewBatch, cfg: ModelConfig) -> tuple[Tensor, Tensor]:
+    """Sample one side's image features at every voxel centre (§6).
+
+    feat (Tensor[B, C, h, w]): the side's stride-4 feature map of the padded image.
+    Returns vol (Tensor[B, C, X, Y, Z]) and mask (Tensor[B, 1, X, Y, Z], feat's dtype, 1 where the voxel
+    lands inside the padded image, as grid_sample sees it, and in front of the camera).
+    """
+    _check_view(feat, view)
+    B, C, h, w = feat.shape
+    X, Y, Z = cfg.n_voxels
+    H_pad, W_pad = view.pad_hw
+    points = voxel_centers(cfg, device=feat.device, dtype=torch.float32)   # (N, 3)
+    u, v, depth = project_centers(points, view.to(feat.device))            # (B, N) each
+    # step 4: normalise by the padded image size
+    gx = u / W_pad * 2 - 1
+    gy = v / H_pad * 2 - 1
+    grid = torch.stack([gx, gy], dim=-1).unsqueeze(1).to(feat.dtype)       # (B, 1, N, 2)
+    # step 5: nearest, zeros outside, align_corners=True
+    sampled = F.grid_sample(feat, grid, mode="nearest", padding_mode="zeros", align_corners=True)  # (B, C, 1, N)
+    # step 6: (N,) is (Z, Y, X) with x fastest -> (B, C, X, Y, Z)
+    vol = sampled.reshape(B, C, Z, Y, X).permute(0, 1, 4, 3, 2)
+    # the pixel grid_sample reads: round((g + 1) / 2 * (size - 1)), same formula and rounding (half to even)
+    ix = torch.round((grid[..., 0] + 1) / 2 * (w - 1)).squeeze(1)          # (B, N)
+    iy = torch.round((grid[..., 1] + 1) / 2 * (h - 1)).squeeze(1)
+    inside = (ix >= 0) & (ix <= w - 1) & (iy >= 0) & (iy <= h - 1) & (depth > 0)
+    mask = inside.to(feat.dtype).reshape(B, 1, Z, Y, X).permute(0, 1, 4, 3, 2)
+    return vol, mask
+
+
+def fuse_volumes(vols: list[Tensor], masks: list[Tensor], mask_aware: bool,
+                 n_views: int | None = None) -> Tensor:
+    """Fuse the per-view volumes (each Tensor[B, C, X, Y, Z]) into one (B, C, X, Y, Z).
+
+    Paper (mask_aware=False, §6): plain mean sum(vols) / n_views, n_views defaulting to len(vols). Pass
+    n_views=2 with only the vehicle volume to keep the paper's scaling when the infrastructure view is
+    missing (a voxel only the vehicle sees is then halved, as it always was in training).
+    mask_aware=True: sum(vol * mask) / max(sum(mask), 1), i.e. the mean over the views that see the voxel;
+    a missing view is absent from the lists or has mask 0.
+    """
+    if not vols or len(vols) != len(masks):
+        raise ValueError(f"fuse_volumes: need one mask per volume, got {len(vols)} volumes and {len(masks)} masks")
+    shape = vols[0].shape
+    for i, (vol, mask) in enumerate(zip(vols, masks)):
+        if vol.shape != shape or mask.shape != (shape[0], 1, *shape[2:]):
+            raise ValueError(f"fuse_volumes: view {i} has volume {tuple(vol.shape)} and mask {tuple(mask.shape)}, "
+                             f"expected {tuple(shape)} and {(shape[0], 1, *shape[2:])}")
+    if not mask_aware:
+        n = len(vols) if n_views is None else n_views
+        if n < len(vols):
+            raise ValueError(f"fuse_volumes: n_views {n} is less than the {len(vols)} volumes given")
+        out = vols[0].clone(memory_format=torch.contiguous_format)  # never writes into the caller's volume
+        for vol in vols[1:]:
+            out += vol
+        return out.div_(n)
+    num = sum(vol * mask for vol, mask in zip(vols, masks))          # (B, C, X, Y, Z)
+    den = sum(masks).clamp(min=1)                                    # (B, 1, X, Y, Z)
+    return (num / den).contiguous()

@@ -7,7 +7,8 @@ Three cooperative pairs, in this data_info order (deliberately not sorted):
                                    labels Car, van, Pedestrian (dropped), TRUCK with h = 0 (dropped)
   vehicle 000011 + infra 000101   infra: no relative_error -> the pair's system_error_offset (-0.3, "0.2");
                                    labels Bus (all numbers as strings), Cyclist (dropped)
-Infra 000204 (relative_error "" / "", in batch 200-210) exists only as the VIC-Async-1 partner of 000205.
+Infra 000204 (relative_error "" / "", in batch 200-210) exists only as the VIC-Async-1 partner of 000205, and
+infra 000099 (batch 90-99) only so that VIC-Async must drop 000100 -> 000099 for the batch start, not for absence.
 Format variants spread over the files: numbers as strings, [[x],[y],[z]] and [x,y,z] translations,
 lidar_to_novatel nested under `transform` or not, width/height in some intrinsic files, mixed-case types.
 Rotations are written with 4 digits, so they are not exactly orthonormal (the reader must fix that).
@@ -27,7 +28,7 @@ import numpy as np
 from emiff_core.geometry.boxes import corners_dair
 
 PAIRS = [("000012", "000205"), ("000010", "000100"), ("000011", "000101")]   # coop data_info order
-ASYNC_ONLY_INFRA = "000204"
+ASYNC_ONLY_INFRA = ("000099", "000204")
 VEHICLE_SIZE = (64, 48)   # (width, height) of the vehicle JPEGs
 INFRA_SIZE = (80, 40)
 
@@ -131,6 +132,7 @@ def _write_vehicle(root: Path, truth: Truth, n: int, vid: str) -> dict:
 
 # infra id -> (relative_error as written or None, delta the reader must apply, stamp µs)
 _INFRA = {
+    "000099": ({"delta_x": 0.1, "delta_y": 0.1}, (0.1, 0.1), 1626247179500000),
     "000100": ({"delta_x": "0.5", "delta_y": ""}, (0.5, 0.0), 1626247179600000),
     "000101": (None, (-0.3, 0.2), 1626247179700000),
     "000204": ({"delta_x": "", "delta_y": ""}, (0.0, 0.0), 1626247189600000),
@@ -167,7 +169,9 @@ def _write_infra(root: Path, truth: Truth, n: int, iid: str) -> dict:
              "calib_virtuallidar_to_world_path": f"calib/virtuallidar_to_world/{iid}.json",
              "label_camera_std_path": f"label/camera/{iid}.json",
              "label_lidar_std_path": f"label/virtuallidar/{iid}.json", "intersection_loc": "yizhuang09"}
-    if iid.startswith("0001"):
+    if iid == "000099":
+        entry.update(batch_id="5", batch_start_id="90", batch_end_id="99")
+    elif iid.startswith("0001"):
         entry.update(batch_id="0", batch_start_id="100", batch_end_id="101")
     else:   # the 3p variant: a list of ranges in place of flat ids (spec §1)
         entry.update(batch_id="1", valid_batch_splits=[{"batch_start_id": "0", "batch_end_id": "50"},
@@ -227,7 +231,7 @@ def write_dair_fixture(root: Path, with_split_file: bool = True) -> Truth:
     root = Path(root)
     truth = Truth(root=root)
     vehicle_ids = sorted(v for v, _ in PAIRS)
-    infra_ids = sorted([i for _, i in PAIRS] + [ASYNC_ONLY_INFRA])
+    infra_ids = sorted([i for _, i in PAIRS] + list(ASYNC_ONLY_INFRA))
     v_entries = [_write_vehicle(root, truth, n, vid) for n, vid in enumerate(vehicle_ids)]
     i_entries = [_write_infra(root, truth, n, iid) for n, iid in enumerate(infra_ids)]
     _write_json(root / "vehicle-side/data_info.json", v_entries)

@@ -135,7 +135,8 @@ def test_bundled_official_split_when_the_root_has_none(tmp_path):
 
 def test_vic_async_k(fixture_dir):
     root, truth = fixture_dir
-    # k=1: 000205 -> 000204 (in range 200-210); 000100 -> 000099 < batch start 100 (dropped); 000101 -> 000100
+    # k=1: 000205 -> 000204 (in range 200-210); 000100 -> 000099 exists but is before batch start 100 (dropped);
+    # 000101 -> 000100
     one = load_pairs(root, async_k=1)
     assert [(p.vehicle_id, p.infra_id) for p in one] == [("000012", "000204"), ("000011", "000100")]
     assert [p.time_diff_ms for p in one] == [pytest.approx(99.96), pytest.approx(100.0)]
@@ -149,10 +150,10 @@ def test_vic_async_k(fixture_dir):
         assert p.infra_stamp_us == truth.infra_stamp_us[p.infra_id]
         assert p.infra_image.name == f"{p.infra_id}.jpg"
         np.testing.assert_array_equal(p.gt_boxes, {q.vehicle_id: q for q in load_pairs(root)}[p.vehicle_id].gt_boxes)
-    # k=3: 000202 is not in the infra data_info (dropped); 000098 and 000097 are before their batch start
-    assert load_pairs(root, async_k=3) == []
-    # k=5: 000200 is inside 200-210 but absent; the range 0-50 must not be used for 000205
-    assert load_pairs(root, async_k=5) == []
+    # k=2: 000203 is not in the infra data_info (dropped); 000098 and 000099 are before batch start 100
+    assert load_pairs(root, async_k=2) == []
+    # k=105: 000205 -> 000100 exists, but 000205's range is 200-210 (not 0-50), so the pair is dropped
+    assert load_pairs(root, async_k=105) == []
 
 
 def test_limit_and_argument_checks(fixture_dir):

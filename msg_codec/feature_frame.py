@@ -233,8 +233,8 @@ def _inflate(comp: memoryview, size: int) -> bytes:
     except zstandard.ZstdError as exc:
         raise E.DecompressionError(f"zstd payload of {len(comp)} B: {exc}") from None
     if len(out) != size:
-        raise E.DecompressionError(f"zstd payload inflates to {'more than ' if len(out) > size else ''}"
-                                   f"{len(out)} B, header shape needs {size} B")
+        got = f"more than {size}" if len(out) > size else str(len(out))
+        raise E.DecompressionError(f"zstd payload inflates to {got} B, header shape needs {size} B")
     return bytes(out)
 
 

@@ -71,7 +71,8 @@ def channel_axis(ndim: int) -> int:
 # ---- fp16 ---------------------------------------------------------------------------------------------------------
 def to_fp16(x: np.ndarray) -> np.ndarray:
     """float32 -> float16 (round to nearest even); refuses values beyond the fp16 range."""
-    h = np.asarray(x, dtype=np.float32).astype(np.float16)
+    with np.errstate(over="ignore"):                                   # overflow is reported below, by value
+        h = np.asarray(x, dtype=np.float32).astype(np.float16)
     if not np.isfinite(h).all():
         big = float(np.max(np.abs(x)))
         raise InvalidFrame(f"fp16 cannot hold max|x| = {big!r} (fp16 max {FP16_MAX}); use fp32 or int8")

@@ -4,7 +4,8 @@ The torch twin of msg_codec/quantize.py (which this package may not import): the
 same order, so `simulate_wire` equals msg_codec's encode + decode bit for bit (tests/codec/test_quantize.py).
 
   fp32         identity (the paper's setting)
-  fp16         round to nearest even: |x - y| <= 2^-11 |x| for normal values, <= 2^-25 below 2^-14
+  fp16         round to nearest even: |x - y| <= 2^-11 |x| for normal values, <= 2^-25 below 2^-14;
+               values beyond 65504 raise ValueError (the encoder refuses them)
   int8         symmetric, scale = max|x| / 127, y = clip(round_half_even(x / scale), -127, 127) * scale:
                |x - y| <= scale / 2 (+ float32 rounding, < scale * 2^-16)
     per-tensor   one scale per sample (the wire carries one sample per message)
@@ -40,7 +41,20 @@ def _int8(x: Tensor, quant: str) -> Tensor:
     scale = amax / INT8_QMAX                                          # float32 division, as numpy
     safe = torch.where(scale > 0, scale, torch.ones_like(scale))      # zero channel: x is all 0 there
     q = torch.clamp(torch.round(x / safe), -INT8_QMAX, INT8_QMAX)     # torch.round: half to even
+    q = q.to(torch.int8).float()                                      # as on the wire: int8 has no -0
     return q * scale
+
+
+class _StraightThrough(torch.autograd.Function):
+    """Forward: the wire's values y exactly (x + (y - x).detach() would flip signed zeros); backward: identity."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, y: Tensor) -> Tensor:
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        return grad, None
 
 
 def simulate_wire(x: Tensor, dtype: str = "fp32", quant: str = "none") -> Tensor:
@@ -54,4 +68,7 @@ def simulate_wire(x: Tensor, dtype: str = "fp32", quant: str = "none") -> Tensor
         return x
     with torch.no_grad():
         y = x.half().float() if dtype == "fp16" else _int8(x, quant)
-    return x + (y - x).detach()
+        if dtype == "fp16" and not torch.isfinite(y).all():
+            # the encoder refuses such a frame (msg_codec.quantize.to_fp16): fail here too, not train on Inf
+            raise ValueError(f"fp16 cannot hold max|x| = {x.abs().max().item()!r} (fp16 max 65504)")
+    return _StraightThrough.apply(x, y)

@@ -102,12 +102,11 @@ def test_sample_view_reads_the_hand_projected_pixel(K, E):
         # the grid is seen, partly missed, and partly behind the camera
         assert (inside & (depth > 0)).sum() > 50 and (~inside & (depth > 0)).sum() > 50
         assert (depth < 0).sum() > 50
-    # the paper samples behind the camera too (§6): such voxels read a feature, but the mask is 0
-    row, col, inside, depth, amb = hand_projection(K_VEH, E_VEH, False)
-    if K is K_VEH:
-        behind_read = inside & (depth < 0) & ~amb
-        assert behind_read.sum() > 0
-        assert (vol[0, 2].numpy()[behind_read] == 1).all() and (mask[0, 0].numpy()[behind_read] == 0).all()
+        if b == 0 and K is K_VEH:
+            # the paper samples behind the camera too (§6): such voxels read a feature, but the mask is 0
+            behind = inside & (depth < 0) & ok
+            assert behind.sum() > 0
+            assert (got[2][behind] == 1).all() and (mask[0, 0].numpy()[behind] == 0).all()
 
 
 def test_flipped_image_with_unflipped_points_matches_unflipped():
@@ -215,3 +214,17 @@ def test_neck_reaches_z_one_for_other_grids(n_z):
     neck = ImVoxelNeck(8, 16, n_z).eval()
     bev = neck(torch.randn(1, 8, 7, 6, n_z))
     assert bev.shape == (1, 16, 6, 7)
+
+
+def test_neck_bev_cell_follows_its_voxel_column():
+    """A feature at voxel column (ix, iy) shows up around BEV[.., iy, ix] (x[..., 0].transpose(-1, -2))."""
+    torch.manual_seed(0)
+    neck = ImVoxelNeck(4, 8, 4).eval()               # eval BN with zero running mean: zero in -> zero out
+    ix, iy = 27, 4
+    vol = torch.zeros(1, 4, 31, 36, 4)
+    vol[0, :, ix, iy, :] = 5.0
+    with torch.no_grad():
+        bev = neck(vol)[0].abs().sum(0)              # (Y, X)
+    rows, cols = torch.nonzero(bev, as_tuple=True)
+    assert len(rows) > 0 and bev[iy, ix] > 0
+    assert (rows - iy).abs().max() <= 9 and (cols - ix).abs().max() <= 9   # 9 stacked 3x3 convs

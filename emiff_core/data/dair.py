@@ -24,7 +24,7 @@ import numpy as np
 
 from emiff_core.data.errors import DatasetError
 from emiff_core.data.jpeg import jpeg_size
-from emiff_core.data.parse import (describe, field, flat, frame_id, matrix, number, number_or_zero,
+from emiff_core.data.parse import (describe, field, flat, frame_id, matrices, matrix, number, number_or_zero,
                                    read_json_dict, read_json_list, rigid, stamp_us, text)
 from emiff_core.data.splits import cooperative_split_ids, resolve_split_file
 from emiff_core.data.types import CameraCalib, PairSample
@@ -82,6 +82,8 @@ class _Reader:
     def __init__(self, root: Path):
         self.root = root
         self.coop_info_path = root / COOP / "data_info.json"
+        self._side_dir = {side: root / side for side in (VEHICLE, INFRA)}
+        self._side_info = {side: d / "data_info.json" for side, d in self._side_dir.items()}
         self._index: dict[str, dict[str, tuple[int, dict]]] = {}
         self._memo: dict[tuple[str, Path], object] = {}
 
@@ -92,7 +94,7 @@ class _Reader:
     def side_index(self, side: str) -> dict[str, tuple[int, dict]]:
         """Frame id (image_path[-10:-4]) -> (position, entry) of one side's data_info."""
         if side not in self._index:
-            path = self.root / side / "data_info.json"
+            path = self._side_info[side]
             index: dict[str, tuple[int, dict]] = {}
             for n, entry in enumerate(read_json_list(path, "the DAIR-V2X-C layout, spec/dair_v2x.md §1")):
                 fid = frame_id(field(entry, "image_path", path, f"[{n}]."), path, f"[{n}].image_path")
@@ -113,11 +115,11 @@ class _Reader:
 
     def side_file(self, side: str, entry: dict, where: str, key: str) -> tuple[Path, str]:
         """(absolute path, who named it) of a file that a side's data_info entry points to."""
-        info = self.root / side / "data_info.json"
+        info = self._side_info[side]
         rel = text(field(entry, key, info, where), info, where + key)
-        if not rel or rel.startswith(("/", "\\")) or ".." in Path(rel).parts:
+        if not rel or rel.startswith(("/", "\\")) or ".." in rel.replace("\\", "/").split("/"):
             raise DatasetError(info, where + key, "a relative path inside the side folder", describe(rel))
-        return self.root / side / rel, f"{info.name} {where}{key}"
+        return self._side_dir[side] / rel, f"{info.name} {where}{key}"
 
     # ---- VIC-Async-k (spec §8) -------------------------------------------------------------------
     def async_infra_id(self, iid: str, k: int, origin_field: str) -> str | None:
@@ -133,7 +135,7 @@ class _Reader:
 
     def _batch_start(self, entry: dict, where: str, i: int) -> int:
         """Flat `batch_start_id` (what the toolkit reads) or the `valid_batch_splits` range holding i."""
-        info = self.root / INFRA / "data_info.json"
+        info = self._side_info[INFRA]
         if "batch_start_id" in entry:
             return int(number(entry["batch_start_id"], info, where + "batch_start_id"))
         ranges = field(entry, "valid_batch_splits", info, where)   # blamed if neither key exists
@@ -192,10 +194,11 @@ class _Reader:
             size = jpeg_size(image, origin)          # the SOF header, no decode
         elif not image.is_file():
             raise DatasetError(image, "(image)", f"an existing JPEG file (named by {origin})", "no such file")
-        return CameraCalib(K=K, D=D, width=size[0], height=size[1], T_world_cam=T_world_cam), image
+        # K and D are memoised per file and shared by pairs: hand each pair its own copy
+        return CameraCalib(K=K.copy(), D=D.copy(), width=size[0], height=size[1], T_world_cam=T_world_cam), image
 
     def _stamp(self, side: str, entry: dict, where: str) -> int:
-        info = self.root / side / "data_info.json"
+        info = self._side_info[side]
         return stamp_us(field(entry, "image_timestamp", info, where), info, where + "image_timestamp")
 
     def vehicle(self, vid: str, origin_field: str):
@@ -231,8 +234,10 @@ class _Reader:
         """(corners_world (N,8,3), boxes (N,7) in vehicle_lidar, types) of the car superclass."""
         info = self.coop_info_path
         rel = text(field(entry, "cooperative_label_path", info, where), info, where + "cooperative_label_path")
+        if not rel or rel.startswith(("/", "\\")) or ".." in rel.replace("\\", "/").split("/"):
+            raise DatasetError(info, where + "cooperative_label_path", "a relative path inside the root", describe(rel))
         path = self.root / rel
-        corners, types = [], []
+        points, names, types = [], [], []
         for n, item in enumerate(read_json_list(path, f"{info.name} {where}cooperative_label_path")):
             p = f"[{n}]."
             kind = text(field(item, "type", path, p), path, p + "type")
@@ -243,9 +248,10 @@ class _Reader:
             if any(number(field(dims, k, path, p + "3d_dimensions."), path, f"{p}3d_dimensions.{k}") == 0
                    for k in ("l", "w", "h")):
                 continue
-            corners.append(matrix(field(item, "world_8_points", path, p), 8, 3, path, p + "world_8_points"))
+            points.append(field(item, "world_8_points", path, p))
+            names.append(p + "world_8_points")
             types.append(kind)
-        corners_world = np.stack(corners) if corners else np.zeros((0, 8, 3))        # (N, 8, 3)
+        corners_world = matrices(points, 8, 3, path, names)                           # (N, 8, 3)
         boxes = boxes_from_dair_corners(transform_points(inv_T(T_world_lidar), corners_world))  # (N, 7)
         return corners_world, boxes, tuple(types)
 
@@ -253,8 +259,9 @@ class _Reader:
     def pair(self, where: str, entry: dict, vid: str, sync_iid: str, iid: str) -> PairSample:
         info = self.coop_info_path
         vcam, T_world_lidar, vimage, vstamp = self.vehicle(vid, where + "vehicle_image_path")
-        pair_offset = lambda: _offset(field(entry, "system_error_offset", info, where), info,  # noqa: E731
-                                      where + "system_error_offset")
+
+        def pair_offset() -> tuple[float, float]:   # read only where the infra file has no relative_error
+            return _offset(field(entry, "system_error_offset", info, where), info, where + "system_error_offset")
         icam, delta, iimage, istamp = self.infra(iid, where + "infrastructure_image_path", pair_offset)
         time_diff_ms = 0.0
         if iid != sync_iid:   # VIC-Async-k: stamps are µs, time_diff in ms (spec §8)

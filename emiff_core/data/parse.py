@@ -51,7 +51,8 @@ def nested_shape(value: list) -> tuple[int, ...] | None:
 def read_json(path: Path, origin: str = "") -> object:
     """Parse one file; `origin` says who referred to it (shown when it is missing)."""
     try:
-        data = Path(path).read_bytes()
+        with open(path, "rb") as f:
+            data = f.read()
     except FileNotFoundError:
         raise DatasetError(path, "(file)", "an existing file" + (f" (named by {origin})" if origin else ""),
                            "no such file") from None
@@ -114,8 +115,32 @@ def number_or_zero(value: object, path: Path, name: str) -> float:
     return number(value, path, name)
 
 
+def _fast_array(value: object, shape: tuple[int, ...]) -> np.ndarray | None:
+    """np.array of a well-formed nested list of finite numbers or numeric strings, else None (-> slow path).
+
+    numpy parses numeric strings like float() does; bools would pass silently, so they are looked for.
+    """
+    try:
+        a = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    if a.shape != shape or not np.isfinite(a).all():
+        return None
+    # JSON true/false would become 1/0: scan for them only when such values occur (rare in real files)
+    if ((a == 0) | (a == 1)).any() and _has_bool(value):
+        return None
+    return a
+
+
+def _has_bool(value: object) -> bool:
+    return type(value) is bool or (isinstance(value, list) and any(_has_bool(v) for v in value))
+
+
 def matrix(value: object, rows: int, cols: int, path: Path, name: str) -> np.ndarray:
     """(rows, cols) float64 from a nested list of numbers."""
+    fast = _fast_array(value, (rows, cols)) if isinstance(value, list) else None
+    if fast is not None:
+        return fast
     shape = nested_shape(value) if isinstance(value, list) else None
     if shape != (rows, cols):
         raise DatasetError(path, name, f"a {rows}x{cols} list of numbers", describe(value))
@@ -123,8 +148,21 @@ def matrix(value: object, rows: int, cols: int, path: Path, name: str) -> np.nda
                      for r, row in enumerate(value)], dtype=np.float64)
 
 
+def matrices(values: list, rows: int, cols: int, path: Path, names: list[str]) -> np.ndarray:
+    """(N, rows, cols) from N nested lists (one array conversion; per-item checks only on failure)."""
+    if not values:
+        return np.zeros((0, rows, cols))
+    fast = _fast_array(values, (len(values), rows, cols))
+    if fast is not None:
+        return fast
+    return np.stack([matrix(v, rows, cols, path, name) for v, name in zip(values, names)])
+
+
 def flat(value: object, n: int, path: Path, name: str) -> np.ndarray:
     """(n,) float64 from a flat list of n numbers."""
+    fast = _fast_array(value, (n,)) if isinstance(value, list) else None
+    if fast is not None:
+        return fast
     if not isinstance(value, list) or nested_shape(value) != (n,):
         raise DatasetError(path, name, f"a list of {n} numbers", describe(value))
     return np.array([number(v, path, f"{name}[{i}]") for i, v in enumerate(value)], dtype=np.float64)
@@ -132,6 +170,10 @@ def flat(value: object, n: int, path: Path, name: str) -> np.ndarray:
 
 def vector3(value: object, path: Path, name: str) -> np.ndarray:
     """(3,) translation from [[x],[y],[z]] (the released form) or [x, y, z] (spec/dair_v2x.md §2)."""
+    if isinstance(value, list):
+        fast = _fast_array(value, (3, 1) if value and isinstance(value[0], list) else (3,))
+        if fast is not None:
+            return fast.reshape(3)
     shape = nested_shape(value) if isinstance(value, list) else None
     if shape == (3, 1):
         return matrix(value, 3, 1, path, name)[:, 0]
@@ -144,11 +186,13 @@ def rotation(value: object, path: Path, name: str) -> np.ndarray:
     """(3,3) proper rotation. Released rotations carry few digits, so they are orthonormalised here with
     nearest_rotation (SVD), as ARCHITECTURE.md §3 asks; matrices far from a rotation are rejected."""
     R = matrix(value, 3, 3, path, name)
-    deviation = float(np.abs(R.T @ R - np.eye(3)).max())
-    if deviation > _MAX_ROTATION_DEVIATION or np.linalg.det(R) <= 0:
-        raise DatasetError(path, name, "a rotation matrix (R^T R = I, det > 0)",
-                           f"max |R^T R - I| = {deviation:.3g}, det = {np.linalg.det(R):.3g}")
-    return nearest_rotation(R)
+    nearest = nearest_rotation(R)
+    # a reflection (det < 0) is >= 1 away from every rotation, so this one test rejects it too
+    deviation = float(np.abs(R - nearest).max())
+    if deviation > _MAX_ROTATION_DEVIATION:
+        raise DatasetError(path, name, f"a rotation matrix (within {_MAX_ROTATION_DEVIATION} of one)",
+                           f"one {deviation:.3g} away, det {np.linalg.det(R):.3g}")
+    return nearest
 
 
 def rigid(obj: object, path: Path, prefix: str = "") -> np.ndarray:

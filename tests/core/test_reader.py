@@ -186,6 +186,8 @@ _BREAKS = {  # name -> (relative file, how to break it, the field the message mu
                      "[0].world_8_points[2][1]", "expected a number, got the string '12,5'"),
     "missing image": ("infrastructure-side/image/000100.jpg", lambda p: p.unlink(),
                       "(image)", "expected an existing JPEG file"),
+    "missing image, size in intrinsic": ("infrastructure-side/image/000205.jpg", lambda p: p.unlink(),
+                                         "(image)", "expected an existing JPEG file"),
     "missing data_info key": ("infrastructure-side/data_info.json",
                               lambda p: _set(p, lambda o: [e.pop("calib_virtuallidar_to_camera_path") for e in o]),
                               "[0].calib_virtuallidar_to_camera_path", "expected the key"),   # 000205, listed first

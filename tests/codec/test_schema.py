@@ -14,7 +14,6 @@ from mcap.writer import Writer
 from mcap_ros2.decoder import DecoderFactory
 from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import CompressedImage
 
 from msg_codec.camera import camera_info_msg, ns_to_stamp, pose_msg
 from msg_codec.diagnostics import Level, diagnostic_array

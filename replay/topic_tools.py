@@ -4,7 +4,7 @@ spec/ros2_from_pypi.md §7).
   list              topic names and types
   hz TOPIC          receive rate; min/max/std of the inter-arrival times over a window
   bw TOPIC          EXACT serialised bytes per message (raw subscription: the CDR as on the wire,
-                    = len(serialize_message(msg))), mean/min/max per message and bytes/s
+                    less RTPS alignment padding, = len(serialize_message(msg))), mean/min/max and bytes/s
   echo TOPIC        MarkerArray as a table of boxes; other types as a short field summary
 
 hz/bw/echo end by themselves with --count N or --duration S and then print one `... summary:` line.
@@ -18,7 +18,7 @@ import sys
 import threading
 import time
 
-from replay.mcap_io import McapIOError, msg_class
+from replay.mcap_io import McapIOError, exact_cdr, msg_class
 
 
 def _stats(values: list[float]) -> tuple[float, float, float, float]:
@@ -96,12 +96,15 @@ class _Bw(_Tool):
         self.each = each
         self.sizes: list[int] = []
         self.times: list[float] = []
+        self.wire_bytes = 0  # as delivered, with the RTPS alignment padding of small samples
 
     def handle(self, data: bytes, t: float) -> None:
-        self.sizes.append(len(data))  # raw=True: the serialised CDR, encapsulation header included
+        self.wire_bytes += len(data)
+        n = len(exact_cdr(data, self.cls))  # = len(serialize_message(msg)): RTPS padding removed
+        self.sizes.append(n)
         self.times.append(t)
         if self.each:
-            print(f"msg {len(self.sizes)}: {len(data)} B", flush=True)
+            print(f"msg {len(self.sizes)}: {n} B", flush=True)
 
     def _line(self) -> str:
         if not self.sizes:
@@ -116,7 +119,8 @@ class _Bw(_Tool):
         print(f"{self.topic}: {self._line()}", flush=True)
 
     def summary(self) -> str:
-        return f"bw summary: topic={self.topic} messages={len(self.sizes)} total_B={sum(self.sizes)} {self._line()}"
+        return (f"bw summary: topic={self.topic} messages={len(self.sizes)} total_B={sum(self.sizes)} "
+                f"wire_B={self.wire_bytes} {self._line()}")
 
 
 def _field_summary(msg, depth: int = 0, max_depth: int = 2) -> list[str]:
@@ -185,7 +189,9 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="emiff topic", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     ls = sub.add_parser("list", help="topic names and types")
-    ls.add_argument("--wait", type=float, default=1.0, help="seconds of discovery before listing (default 1)")
+    # A new participant here sees the others only after up to ~3 s (Fast DDS answers at its periodic
+    # participant announcement; measured 0.02-3.1 s with and without the SHM profile), hence 3.5 s.
+    ls.add_argument("--wait", type=float, default=3.5, help="seconds of discovery before listing (default 3.5)")
     for name, text in (("hz", "receive rate"), ("bw", "exact bytes per message"), ("echo", "print messages")):
         s = sub.add_parser(name, help=text)
         s.add_argument("topic")

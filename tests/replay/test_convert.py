@@ -1,0 +1,163 @@
+"""`emiff convert`: the MCAP, read back with an INDEPENDENT decoder (mcap + mcap_ros2), equals the dataset."""
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from emiff_core.data import load_pairs
+from emiff_core.geometry.transforms import quaternion_to_rotation
+from replay import convert as conv
+from tests.core.dair_fixture import write_dair_fixture
+
+
+@pytest.fixture(scope="module")
+def dair(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("dair")
+    write_dair_fixture(root)
+    return root
+
+
+def decode_all(path: Path) -> tuple[list, object, dict]:
+    """(schema, channel, message, decoded) in file order, the summary and the metadata, CRCs validated."""
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        header = reader.get_header()
+        rows = list(reader.iter_decoded_messages(log_time_order=False))
+        summary = reader.get_summary()
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    assert header.profile == "ros2"
+    return rows, summary, meta
+
+
+def stamp_ns(header) -> int:
+    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+
+def check_pose(msg, T: np.ndarray) -> None:
+    p, q = msg.pose.position, msg.pose.orientation
+    assert msg.header.frame_id == "world"
+    np.testing.assert_array_equal([p.x, p.y, p.z], T[:3, 3])          # float64 end to end
+    np.testing.assert_allclose(quaternion_to_rotation([q.x, q.y, q.z, q.w]), T[:3, :3], atol=1e-12)
+    assert math.isclose(q.x ** 2 + q.y ** 2 + q.z ** 2 + q.w ** 2, 1.0, abs_tol=1e-12)
+
+
+def check_info(msg, cam, frame: str) -> None:
+    assert msg.header.frame_id == frame
+    np.testing.assert_array_equal(np.reshape(msg.k, (3, 3)), cam.K)
+    np.testing.assert_array_equal(msg.d, cam.D)
+    assert (msg.width, msg.height, msg.distortion_model) == (cam.width, cam.height, "plumb_bob")
+    np.testing.assert_array_equal(np.reshape(msg.p, (3, 4)), np.hstack([cam.K, np.zeros((3, 1))]))
+    np.testing.assert_array_equal(np.reshape(msg.r, (3, 3)), np.eye(3))
+
+
+def check_gt(msg, boxes: np.ndarray) -> None:
+    assert msg.markers[0].action == 3  # DELETEALL first (ARCHITECTURE.md §3)
+    cubes = msg.markers[1:]
+    assert len(cubes) == len(boxes)
+    for rank, (m, b) in enumerate(zip(cubes, boxes)):
+        assert (m.ns, m.id, m.type, m.header.frame_id, float(m.text)) == ("car", rank, 1, "vehicle_lidar", 1.0)
+        np.testing.assert_allclose([m.pose.position.x, m.pose.position.y, m.pose.position.z], b[:3], atol=1e-9)
+        np.testing.assert_allclose([m.scale.x, m.scale.y, m.scale.z], b[3:6], atol=1e-9)
+        yaw = 2 * math.atan2(m.pose.orientation.z, m.pose.orientation.w)
+        assert math.isclose(math.remainder(yaw - b[6], 2 * math.pi), 0.0, abs_tol=1e-9)
+
+
+def test_mcap_decodes_independently_to_the_dataset(dair, tmp_path, capsys):
+    out = tmp_path / "pairs.mcap"
+    assert conv.main([str(dair), str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    pairs = load_pairs(dair)
+    assert f"{conv.VEHICLE_IMAGE:<42} {len(pairs):>7} msgs" in printed
+    rows, summary, meta = decode_all(out)
+    assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
+    assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
+    assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+    assert {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()} == conv.TOPIC_TYPES
+    assert len(rows) == 8 * len(pairs)
+
+    by_pair = defaultdict(dict)  # pair index -> topic -> decoded
+    for schema, channel, message, msg in rows:
+        assert message.log_time == message.publish_time == stamp_ns(
+            msg.header if hasattr(msg, "header") else msg.markers[0].header)
+        by_pair[message.sequence][channel.topic] = (message.log_time, msg)
+    # file order: pair by pair in data_info order, each pair sorted by log time
+    seqs = [m.sequence for _, _, m, _ in rows]
+    assert seqs == sorted(seqs)
+    for k in range(len(pairs)):
+        times = [m.log_time for _, _, m, _ in rows if m.sequence == k]
+        assert times == sorted(times)
+
+    for k, pair in enumerate(pairs):
+        got = by_pair[k]
+        v_ns, i_ns = pair.vehicle_stamp_us * 1000, pair.infra_stamp_us * 1000
+        for topic in (conv.VEHICLE_IMAGE, conv.VEHICLE_INFO, conv.VEHICLE_CAM_POSE, conv.VEHICLE_POSE, conv.GT_BOXES):
+            assert got[topic][0] == v_ns
+        for topic in (conv.INFRA_IMAGE, conv.INFRA_INFO, conv.INFRA_CAM_POSE):
+            assert got[topic][0] == i_ns
+        for topic, path, frame in ((conv.VEHICLE_IMAGE, pair.vehicle_image, "vehicle_camera"),
+                                   (conv.INFRA_IMAGE, pair.infra_image, "infrastructure_camera")):
+            img = got[topic][1]
+            assert (img.format, img.header.frame_id) == ("jpeg", frame)
+            assert bytes(img.data) == Path(path).read_bytes()
+        check_info(got[conv.VEHICLE_INFO][1], pair.vehicle_cam, "vehicle_camera")
+        check_info(got[conv.INFRA_INFO][1], pair.infra_cam, "infrastructure_camera")
+        check_pose(got[conv.VEHICLE_CAM_POSE][1], pair.vehicle_cam.T_world_cam)
+        check_pose(got[conv.INFRA_CAM_POSE][1], pair.infra_cam.T_world_cam)
+        check_pose(got[conv.VEHICLE_POSE][1], pair.T_world_vehicle_lidar)
+        check_gt(got[conv.GT_BOXES][1], pair.gt_boxes)
+
+    rows_meta = json.loads(meta[conv.METADATA_PAIRS]["pairs"])
+    assert rows_meta == [[p.vehicle_stamp_us * 1000, p.vehicle_id, p.infra_id, p.infra_stamp_us * 1000] for p in pairs]
+    assert meta[conv.METADATA_CONVERT]["split"] == "all"
+
+
+def test_split_limit_and_async_are_applied(dair, tmp_path):
+    out = tmp_path / "a.mcap"
+    assert conv.main([str(dair), str(out), "--async-k", "1", "--limit", "1", "--no-progress"]) == 0
+    pair = load_pairs(dair, async_k=1, limit=1)[0]
+    rows, _, meta = decode_all(out)
+    assert len(rows) == 8
+    assert json.loads(meta[conv.METADATA_PAIRS]["pairs"])[0][1:3] == [pair.vehicle_id, pair.infra_id]
+    img = next(msg for _, c, _, msg in rows if c.topic == conv.INFRA_IMAGE)
+    assert bytes(img.data) == Path(pair.infra_image).read_bytes()
+    assert meta[conv.METADATA_CONVERT]["async_k"] == "1"
+
+    out2 = tmp_path / "val.mcap"
+    assert conv.main([str(dair), str(out2), "--split", "val", "--no-progress"]) == 0
+    ids = [r[1] for r in json.loads(decode_all(out2)[2][conv.METADATA_PAIRS]["pairs"])]
+    assert ids == [p.vehicle_id for p in load_pairs(dair, split="val")]
+
+
+@pytest.mark.parametrize("exc", [RuntimeError("disk on fire"), KeyboardInterrupt()])
+def test_failure_mid_conversion_leaves_no_file(dair, tmp_path, monkeypatch, exc):
+    calls = []
+    real = conv.pair_messages
+
+    def failing(pair):
+        calls.append(pair)
+        if len(calls) == 2:
+            raise exc
+        return real(pair)
+    monkeypatch.setattr(conv, "pair_messages", failing)
+    out = tmp_path / "x.mcap"
+    if isinstance(exc, KeyboardInterrupt):
+        assert conv.main([str(dair), str(out), "--no-progress"]) == 130
+    else:
+        with pytest.raises(RuntimeError, match="disk on fire"):
+            conv.convert(dair, out, progress=False)
+    assert len(calls) == 2
+    assert list(tmp_path.iterdir()) == []  # neither x.mcap nor x.mcap.partial
+
+
+def test_reader_errors_are_one_line_exit_2(tmp_path, capsys):
+    assert conv.main([str(tmp_path / "nowhere"), str(tmp_path / "o.mcap"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("emiff convert:") and len(err.splitlines()) == 1 and "nowhere" in err
+    assert not (tmp_path / "o.mcap").exists()

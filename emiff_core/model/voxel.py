@@ -103,9 +103,12 @@ def sample_view(feat: Tensor, view: ViewBatch, cfg: ModelConfig) -> tuple[Tensor
     # step 4: normalise by the padded image size
     gx = u / W_pad * 2 - 1
     gy = v / H_pad * 2 - 1
-    grid = torch.stack([gx, gy], dim=-1).unsqueeze(1).to(feat.dtype)       # (B, 1, N, 2)
+    # pixel coordinates stay at least float32: in half precision u ~ 960 px would be off by ~0.5 px
+    sdtype = torch.float64 if feat.dtype == torch.float64 else torch.float32
+    grid = torch.stack([gx, gy], dim=-1).unsqueeze(1).to(sdtype)           # (B, 1, N, 2)
     # step 5: nearest, zeros outside, align_corners=True
-    sampled = F.grid_sample(feat, grid, mode="nearest", padding_mode="zeros", align_corners=True)  # (B, C, 1, N)
+    sampled = F.grid_sample(feat.to(sdtype), grid, mode="nearest", padding_mode="zeros",
+                            align_corners=True).to(feat.dtype)                # (B, C, 1, N)
     # step 6: (N,) is (Z, Y, X) with x fastest -> (B, C, X, Y, Z)
     vol = sampled.reshape(B, C, Z, Y, X).permute(0, 1, 4, 3, 2)
     # the pixel grid_sample reads: round((g + 1) / 2 * (size - 1)), same formula and rounding (half to even)

@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_reader.py --pairs 2000 [--boxes 10] [--keep DIR]
 
-Prints seconds for load_pairs (all, and VIC-Async-1) and the time extrapolated to the 9,311 pairs of
+Prints wall and CPU seconds for load_pairs (all, and VIC-Async-1) and the time extrapolated to the 9,311 pairs of
 DAIR-V2X-C. The folder is throw-away (identity-ish calibrations, 16x16 JPEGs); only the file count and
 sizes matter here.
 """
@@ -77,11 +77,11 @@ def main() -> None:
         _write(root, args.pairs, args.boxes)
         print(f"wrote {args.pairs} pairs in {time.perf_counter() - t0:.1f} s ({root})")
         for k in (0, 1):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             pairs = load_pairs(root, async_k=k)
-            dt = time.perf_counter() - t0
+            dt, cpu = time.perf_counter() - t0, time.process_time() - c0
             print(f"load_pairs async_k={k}: {len(pairs)} pairs, {sum(len(p.gt_types) for p in pairs)} boxes "
-                  f"in {dt:.2f} s = {1e3 * dt / max(len(pairs), 1):.2f} ms/pair "
+                  f"in {dt:.2f} s wall ({cpu:.2f} s CPU) = {1e3 * dt / max(len(pairs), 1):.2f} ms/pair "
                   f"(-> {9311 * dt / max(len(pairs), 1):.1f} s for 9,311 pairs)")
     finally:
         if args.keep is None:

@@ -237,3 +237,34 @@ def test_jpeg_size_reads_the_frame_header(tmp_path):
     path.write_bytes(b"\x89PNG....")
     with pytest.raises(DatasetError, match=r"a\.jpg: \(image\): expected a JPEG"):
         jpeg_size(path)
+
+
+def test_reads_a_synthetic_folder(tmp_path):
+    """`emiff sample` output (replay/synthetic, written by another module) reads cleanly and consistently."""
+    from replay.synthetic.cli import main as sample_main
+    out = tmp_path / "syn"
+    assert sample_main([str(out), "--pairs", "6", "--seed", "3", "--image-size", "96x64",
+                        "--frames-per-scene", "2", "--workers", "1"]) == 0
+    before = _tree_digest(out)
+    pairs = load_pairs(out)
+    assert len(pairs) == 6
+    split = json.loads((out / "cooperative-split-data.json").read_text())["cooperative_split"]
+    for name in ("train", "val", "test"):
+        assert [p.vehicle_id for p in load_pairs(out, name)] == [p.vehicle_id for p in pairs
+                                                                 if p.vehicle_id in set(split[name])]
+    assert sum(len(load_pairs(out, name)) for name in ("train", "val", "test")) == 6
+    for p in pairs:
+        for T in (p.T_world_vehicle_lidar, p.vehicle_cam.T_world_cam, p.infra_cam.T_world_cam, p.E_v, p.E_i):
+            assert T.shape == (4, 4) and np.isfinite(T).all()
+        assert np.isfinite(p.P_v).all() and np.isfinite(p.P_i).all()
+        assert (p.vehicle_cam.width, p.vehicle_cam.height) == (p.infra_cam.width, p.infra_cam.height) == (96, 64)
+        assert len(p.gt_boxes) > 0 and np.isfinite(p.gt_boxes).all() and (p.gt_boxes[:, 3:6] > 0).all()
+        # independent check of the pose chain: the generator's own vehicle-frame labels (label/lidar, at the
+        # point-cloud stamp) lie next to the cooperative world boxes mapped into vehicle_lidar
+        lidar = json.loads((out / f"vehicle-side/label/lidar/{p.vehicle_id}.json").read_text())
+        centres = np.array([[float(o["3d_location"][k]) for k in "xyz"] for o in lidar])       # (M, 3)
+        gap = np.linalg.norm(p.gt_boxes[:, None, :3] - centres[None], axis=-1).min(axis=1)     # (N,)
+        assert gap.max() < 2.0, gap.max()
+    async_pairs = load_pairs(out, async_k=1)
+    assert 0 < len(async_pairs) < 6 and all(p.time_diff_ms > 0 for p in async_pairs)
+    assert _tree_digest(out) == before

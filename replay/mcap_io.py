@@ -64,19 +64,19 @@ def message_stamp_ns(msg) -> int | None:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
-def exact_cdr(data: bytes, cls: type) -> bytes:
+def exact_cdr(data: bytes, cls: type, msg=None) -> bytes:
     """The message's own CDR bytes from what a raw subscription delivered.
 
     RTPS pads an unfragmented DATA payload to a multiple of 4 bytes and Fast DDS 2.14 does not record the
     padding in the encapsulation options, so a raw subscription can get up to 3 extra zero bytes (seen on
     this machine: 37 B serialised -> 40 B received; fragmented samples, > 64 KB, arrive exact). A length that
     is not a multiple of 4 carries no padding; otherwise the exact length comes from a round trip
-    (len(serialize_message(msg)) is exact, spec/ros2_from_pypi.md §5).
+    (len(serialize_message(msg)) is exact, spec/ros2_from_pypi.md §5). `msg`: the data already deserialised.
     """
     if len(data) % 4:
         return data
     from rclpy.serialization import deserialize_message, serialize_message
-    n = len(serialize_message(deserialize_message(data, cls)))
+    n = len(serialize_message(deserialize_message(data, cls) if msg is None else msg))
     if n > len(data):
         raise McapIOError(f"{cls.__name__}: {len(data)} B received, but the message serialises to {n} B")
     return data[:n]

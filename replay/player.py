@@ -320,6 +320,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         executor.shutdown()
+        if spinner.is_alive():
+            spinner.join(timeout=5)  # a spinning thread alive at interpreter exit aborts the process
         node.destroy_node()
         rclpy.try_shutdown()
     for topic, n in sorted(stats.published.items()):

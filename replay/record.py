@@ -18,7 +18,7 @@ import threading
 import time
 from collections import Counter
 
-from replay.mcap_io import McapIOError, McapWriter, message_stamp_ns, msg_class
+from replay.mcap_io import McapIOError, McapWriter, exact_cdr, message_stamp_ns, msg_class
 
 # Nodes that are always present and never recorded unless named: discovery noise.
 _GRAPH_NOISE = ("/rosout", "/parameter_events")
@@ -73,7 +73,9 @@ class Recorder:
 
         def on_message(data: bytes) -> None:
             receive_ns = time.time_ns()
-            stamp = message_stamp_ns(deserialize_message(data, cls))
+            msg = deserialize_message(data, cls)
+            stamp = message_stamp_ns(msg)
+            data = exact_cdr(data, cls, msg)  # without the RTPS alignment padding of small samples
             with self._lock:
                 self.writer.write(topic, type_name, data, receive_ns if stamp is None else stamp, receive_ns)
                 self.counts[topic] += 1

@@ -3,6 +3,7 @@
   sub      subscribe (raw) to TOPIC=TYPE pairs and write one JSON line per message:
            {"topic", "stamp_ns", "size", "sha256", "recv_ns"}; ends after --expect messages or --timeout
   respond  answer each vehicle image with a MarkerArray on /vehicle/emiff/detections carrying its stamp
+           (after --delay s) and log {"answered", "recv_ns", "answered_at_ns"} per image
   pub      publish known messages forever (until SIGINT/--timeout): CompressedImages of cycling sizes on
            /probe/image and a fixed box MarkerArray on /probe/boxes; writes the expected values to --out
 """
@@ -31,7 +32,8 @@ PUB_SCORES = [0.9, 0.55, 0.125]
 
 def _sub(node, a, stop) -> None:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from rclpy.serialization import deserialize_message
+    from rclpy.serialization import deserialize_message, serialize_message
+    from msg_codec.camera import stamp_to_ns
     from replay.mcap_io import message_stamp_ns, msg_class
     out = open(a.out, "w")
     n = [0]
@@ -42,8 +44,12 @@ def _sub(node, a, stop) -> None:
 
         def cb(data: bytes, topic=topic, cls=cls) -> None:
             recv = time.time_ns()
-            rec = {"topic": topic, "stamp_ns": message_stamp_ns(deserialize_message(data, cls)), "size": len(data),
-                   "sha256": hashlib.sha256(data).hexdigest(), "recv_ns": recv}
+            msg = deserialize_message(data, cls)
+            # RTPS pads small samples to 4 B: the message's own bytes are the first len(serialize(msg))
+            own = data[:len(serialize_message(msg))]
+            stamp = stamp_to_ns(msg.clock) if hasattr(msg, "clock") else message_stamp_ns(msg)
+            rec = {"topic": topic, "stamp_ns": stamp, "size": len(own),
+                   "sha256": hashlib.sha256(own).hexdigest(), "recv_ns": recv}
             out.write(json.dumps(rec) + "\n")
             out.flush()
             n[0] += 1
@@ -64,9 +70,12 @@ def _respond(node, a, stop) -> None:
     log = open(a.out, "w")
 
     def cb(msg) -> None:
+        recv = time.time_ns()
         stamp = stamp_to_ns(msg.header.stamp)
+        time.sleep(a.delay)  # a slow "model": a lock-step replay must wait for it
+        answered_at = time.time_ns()
         pub.publish(boxes_to_marker_array(np.zeros((1, 7)) + 1.0, np.ones(1), stamp))
-        log.write(json.dumps({"answered": stamp}) + "\n")
+        log.write(json.dumps({"answered": stamp, "recv_ns": recv, "answered_at_ns": answered_at}) + "\n")
         log.flush()
     node.create_subscription(CompressedImage, "/vehicle/camera/image/compressed", cb, SENSOR_SUB)
     Path(a.out + ".ready").write_text("ready")
@@ -116,6 +125,7 @@ def main() -> int:
     p.add_argument("--timeout", type=float, default=60.0)
     p.add_argument("--rate", type=float, default=20.0)
     p.add_argument("--best-effort", action="store_true")
+    p.add_argument("--delay", type=float, default=0.0, help="respond: seconds before answering")
     a = p.parse_args()
     use_shm_profile()
     import rclpy

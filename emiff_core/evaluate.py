@@ -234,6 +234,21 @@ def _match_chunk(frames: list[_Frame], first_frame: int, lists: dict) -> None:
                 lst.group.append(np.where(is_tp, 0, 1)), lst.order.append(np.where(is_tp, rk, p_idx[m]))
 
 
+def _chunk_bounds(frames: list[_Frame]):
+    """Consecutive (start, stop) frame ranges whose padded blocks stay under _CHUNK_CELLS: this bounds both
+    the IoU block (F, G, P) and the matching state (24, F, P), with G counted as at least 8."""
+    start = 0
+    while start < len(frames):
+        stop, G, P = start, 1, 1
+        while stop < len(frames):
+            g2, p2 = max(G, len(frames[stop].gt)), max(P, len(frames[stop].pred))
+            if stop > start and (stop - start + 1) * max(g2, 8) * p2 > _CHUNK_CELLS:
+                break
+            G, P, stop = g2, p2, stop + 1
+        yield start, stop
+        start = stop
+
+
 class Evaluator:
     """Accumulates frames (in dataset order), then scores them all at once with `result()`."""
 
@@ -260,17 +275,8 @@ class Evaluator:
         if self._raw is not None and self._raw[0] == len(self._frames):
             return self._raw[1]
         lists = {(v, r, t): _Lists() for v in range(2) for r in range(len(BUCKETS)) for t in range(len(THRESHOLDS))}
-        start = 0
-        while start < len(self._frames):
-            stop, G, P = start, 1, 1
-            while stop < len(self._frames):
-                g2, p2 = max(G, len(self._frames[stop].gt)), max(P, len(self._frames[stop].pred))
-                # bound both the IoU block (F, G, P) and the matching state (24, F, P); G counted as >= 8
-                if stop > start and (stop - start + 1) * max(g2, 8) * p2 > _CHUNK_CELLS:
-                    break
-                G, P, stop = g2, p2, stop + 1
+        for start, stop in _chunk_bounds(self._frames):
             _match_chunk(self._frames[start:stop], start, lists)
-            start = stop
         counts = self.num_gt()
         out = {}
         for (v, r, t), lst in lists.items():

@@ -1,0 +1,145 @@
+"""`emiff eval`: score result JSONs (or a checkpoint, or a recording) with the DAIR-V2X protocol.
+
+    emiff eval --results DIR --data DAIR_ROOT --split val [--split-file F] [--protocol dair|emiff] [--json]
+    emiff eval --checkpoint CK [--out RESULTS] [--device cpu] --data DAIR_ROOT --split val ...
+    emiff eval --mcap REC.mcap [--out RESULTS] --data DAIR_ROOT --split val ...
+
+GT comes from the DAIR-V2X-C reader (emiff_core.data.load_pairs: cooperative data_info order, car superclass,
+world_8_points), mapped to vehicle_lidar with the true inverse of T_world_vehicle_lidar (the toolkit uses
+np.matrix(R).I). A split frame without a result file is scored as an empty prediction (no box) and counted;
+result files of frames outside the split are ignored and counted. Protocol: emiff_core/evaluate.py.
+With --json the LAST stdout line is the result object (NaN written as null).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from emiff_core.data import DatasetError, load_pairs
+from emiff_core.evaluate import BUCKETS, PROTOCOLS, THRESHOLDS, EvalError, Evaluator
+from emiff_core.results import ResultsError, read_results
+
+# Extension points: other sources of result files, imported only when asked for.
+#   --checkpoint: helper "train"  emiff_core.infer.predict_split(checkpoint, root, split, split_file, out_dir, device)
+#   --mcap:       helper "nodes"  replay.record_results.mcap_to_results(mcap, out_dir)
+# Each returns the folder it wrote the result JSONs into.
+SOURCES = {"checkpoint": ("emiff_core.infer", "predict_split"), "mcap": ("replay.record_results", "mcap_to_results")}
+
+
+class _Exit(Exception):
+    """A one-line failure with an exit code."""
+
+    def __init__(self, message: str, code: int = 1):
+        super().__init__(message)
+        self.code = code
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="emiff eval", description="Score detections with the DAIR-V2X VIC3D protocol "
+                                "(AP_3D / AP_BEV at IoU 0.3/0.5/0.7, Overall and 0-30/30-50/50-100 m, AB).")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--results", type=Path, help="folder of {vehicle_id}.json result files")
+    src.add_argument("--checkpoint", type=Path, help="run this checkpoint on the split first, then score")
+    src.add_argument("--mcap", type=Path, help="recording of /vehicle/emiff/detections to score")
+    p.add_argument("--out", type=Path, help="where --checkpoint/--mcap write result files (default: a new temp folder)")
+    p.add_argument("--device", default="auto", help="torch device for --checkpoint (default auto)")
+    p.add_argument("--data", type=Path, required=True, help="DAIR-V2X-C root (cooperative-vehicle-infrastructure/)")
+    p.add_argument("--split", default="val", help="cooperative split: train/val/test/test_A or all (default val)")
+    p.add_argument("--split-file", type=Path, help="split JSON (default: DATA/cooperative-split-data.json, else bundled)")
+    p.add_argument("--async-k", type=int, default=0, help="VIC-Async-k frame set (spec §8), default 0")
+    p.add_argument("--protocol", choices=PROTOCOLS, default="dair", help="dair (OpenDAIRV2X) or emiff (§5.9)")
+    p.add_argument("--json", action="store_true", help="print the result object as the last line")
+    return p
+
+
+def _source_dir(args) -> Path:
+    """The folder of result files: given, or produced by an extension source."""
+    if args.results is not None:
+        return args.results
+    kind = "checkpoint" if args.checkpoint is not None else "mcap"
+    if kind == "checkpoint" and args.async_k:
+        raise _Exit("emiff eval --checkpoint: predict_split runs VIC-Sync pairs only; drop --async-k", 2)
+    module_name, func_name = SOURCES[kind]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as e:
+        if e.name == module_name or module_name.startswith(f"{e.name}."):
+            raise _Exit(f"emiff eval --{kind}: {module_name} is not available yet (needs {module_name}.{func_name})", 2)
+        raise
+    func = getattr(module, func_name, None)
+    if func is None:
+        raise _Exit(f"emiff eval --{kind}: {module_name} has no {func_name}() yet", 2)
+    out = args.out if args.out is not None else Path(tempfile.mkdtemp(prefix=f"emiff_eval_{kind}_"))
+    print(f"writing result files to {out}")
+    if kind == "checkpoint":
+        return Path(func(args.checkpoint, args.data, args.split, args.split_file, out, args.device))
+    return Path(func(args.mcap, out))
+
+
+def score(pairs, results: dict, protocol: str) -> tuple[dict, Evaluator, int, int]:
+    """PairSamples (dataset order) + read_results() output -> (result dict, evaluator, missing, extra)."""
+    ev = Evaluator(protocol)
+    missing = 0
+    empty = (np.zeros((0, 8, 3)), np.zeros(0, np.int64), np.zeros(0), 0.0)
+    for pair in pairs:
+        T_vehicle_world = np.linalg.inv(np.asarray(pair.T_world_vehicle_lidar, dtype=np.float64))
+        world = np.asarray(pair.gt_corners_world, dtype=np.float64).reshape(-1, 8, 3)
+        gt = world @ T_vehicle_world[:3, :3].T + T_vehicle_world[:3, 3]       # (G, 8, 3) vehicle_lidar
+        if pair.vehicle_id not in results:
+            missing += 1
+        corners, labels, scores, ab = results.get(pair.vehicle_id, empty)
+        ev.add_frame(gt, corners, labels, scores, ab, frame_id=pair.vehicle_id)
+    extra = len(set(results) - {p.vehicle_id for p in pairs})
+    return ev.result(), ev, missing, extra
+
+
+def format_table(res: dict, num_gt: dict[str, int], protocol: str) -> str:
+    head = f"{'range':<9}" + "".join(f"{'AP_3D@' + str(t):>10}" for t in THRESHOLDS) + \
+        "".join(f"{'AP_BEV@' + str(t):>11}" for t in THRESHOLDS) + f"{'#GT':>8}"
+    lines = [f"protocol {protocol}, {res['frames']} frames", head]
+    for name, _, _ in BUCKETS:
+        label = name if name == "overall" else f"{name} m"
+        row = f"{label:<9}" + "".join(f"{res['3d'][str(t)][name]:>10.2f}" for t in THRESHOLDS)
+        row += "".join(f"{res['bev'][str(t)][name]:>11.2f}" for t in THRESHOLDS) + f"{num_gt[name]:>8d}"
+        lines.append(row)
+    lines.append(f"AB {res['ab_bytes']:.2f} bytes/frame")
+    return "\n".join(lines)
+
+
+def _json_safe(obj):
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    return None if isinstance(obj, float) and math.isnan(obj) else obj
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        results = read_results(_source_dir(args))
+        pairs = load_pairs(args.data, args.split, split_file=args.split_file, async_k=args.async_k)
+        if not pairs:
+            raise _Exit(f"emiff eval: split {args.split!r} of {args.data} has no frames")
+        res, ev, missing, extra = score(pairs, results, args.protocol)
+    except _Exit as e:
+        print(str(e), file=sys.stderr)
+        return e.code
+    except (ResultsError, EvalError, DatasetError, OSError, ValueError) as e:
+        print(f"emiff eval: {e}", file=sys.stderr)
+        return 1
+    print(f"{len(results)} result files; {missing} of {len(pairs)} split frames have none and are scored as "
+          f"empty predictions; {extra} files outside the split ignored")
+    print(format_table(res, ev.num_gt(), args.protocol))
+    if args.json:
+        print(json.dumps(_json_safe(res)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -15,6 +17,8 @@ from emiff_core.data import load_pairs
 from emiff_core.geometry.transforms import quaternion_to_rotation
 from replay import convert as conv
 from tests.core.dair_fixture import write_dair_fixture
+
+EMIFF = str(Path(sys.executable).with_name("emiff"))
 
 
 @pytest.fixture(scope="module")
@@ -69,12 +73,24 @@ def check_gt(msg, boxes: np.ndarray) -> None:
         assert math.isclose(math.remainder(yaw - b[6], 2 * math.pi), 0.0, abs_tol=1e-9)
 
 
-def test_mcap_decodes_independently_to_the_dataset(dair, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory) -> Path:
+    """2 pairs from the synthetic generator, small images."""
+    root = tmp_path_factory.mktemp("syn") / "dair"
+    subprocess.run([EMIFF, "sample", str(root), "--pairs", "2", "--seed", "5", "--image-size", "320x180",
+                    "--workers", "1"], check=True, capture_output=True, timeout=300)
+    return root
+
+
+@pytest.mark.parametrize("source", ["dair", "synthetic"])
+def test_mcap_decodes_independently_to_the_dataset(source, request, tmp_path, capsys):
+    root = request.getfixturevalue(source)
     out = tmp_path / "pairs.mcap"
-    assert conv.main([str(dair), str(out), "--no-progress"]) == 0
+    assert conv.main([str(root), str(out), "--no-progress"]) == 0
     printed = capsys.readouterr().out
-    pairs = load_pairs(dair)
+    pairs = load_pairs(root)
     assert f"{conv.VEHICLE_IMAGE:<42} {len(pairs):>7} msgs" in printed
+    assert sum(len(p.gt_boxes) for p in pairs) > 0
     rows, summary, meta = decode_all(out)
     assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
     assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}

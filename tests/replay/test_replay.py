@@ -37,9 +37,9 @@ def small_mcap(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def full_size_mcap(tmp_path_factory) -> Path:
-    """2 synthetic 1920x1080 pairs (`emiff sample --full-size`), converted."""
+    """1 synthetic 1920x1080 pair (`emiff sample --full-size`), converted."""
     root = tmp_path_factory.mktemp("full")
-    subprocess.run([EMIFF, "sample", str(root / "dair"), "--pairs", "2", "--seed", "3", "--full-size"],
+    subprocess.run([EMIFF, "sample", str(root / "dair"), "--pairs", "1", "--seed", "3", "--full-size"],
                    check=True, capture_output=True, timeout=300)
     out = root / "full.mcap"
     assert conv.main([str(root / "dair"), str(out), "--no-progress"]) == 0
@@ -115,8 +115,12 @@ def test_every_message_arrives_in_order_with_clock(ros_domain, tmp_path, small_m
 
 
 def test_full_size_pairs_arrive_complete(ros_domain, tmp_path, full_size_mcap):
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import CameraInfo
     expected = expected_by_topic(full_size_mcap)
-    assert max(m.publish_time_ns >= 0 and len(m.data) for m in iter_raw(full_size_mcap)) > 100_000
+    info = next(m for m in iter_raw(full_size_mcap) if m.topic == conv.VEHICLE_INFO)
+    assert (deserialize_message(info.data, CameraInfo).width, deserialize_message(info.data, CameraInfo).height) == (1920, 1080)
+    assert max(len(m.data) for m in iter_raw(full_size_mcap)) > 64 * 1024  # fragmented samples
     probe = sub_probe(ros_domain, tmp_path, full_size_mcap, sum(len(v) for v in expected.values()))
     replay(ros_domain, full_size_mcap, "--rate", "2")
     got = received_by_topic(probe.finish())

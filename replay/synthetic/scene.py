@@ -259,7 +259,9 @@ def build_scene(seed: int, index: int, n_frames: int, width: int, height: int) -
     T_world_L = make_T(Rz(irng.uniform(-np.pi, np.pi)),
                        [2600 + irng.uniform(-300, 300), 1700 + irng.uniform(-300, 300), 20 + irng.uniform(-2, 2)])
     infra = _infra_rig(irng, width, height)
-    statics = _statics(irng) + [infra.pop("pole")]
+    pole = infra.pop("pole")
+    # no street light right in front of the infrastructure camera
+    statics = [st for st in _statics(irng) if np.hypot(*(st.box_L[:2] - pole.box_L[:2])) > 30] + [pole]
     veh = _vehicle_rig(seed, width, height)
     stamps = _stamps(rng, index, n_frames)
     to_s = lambda us: (int(us) - stamps["base_us"]) / 1e6  # noqa: E731

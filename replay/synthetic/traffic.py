@@ -117,7 +117,7 @@ def _queue(rng, lane: list[Car], lateral: float, heading: int, stop_s: float, n:
 
 def make_traffic(rng: np.random.Generator, ego: Car, t_span: tuple[float, float], density: float) -> list[Car]:
     """All cars of one scene (ego included, first). Cars on road A span the vehicle's 100 m and more."""
-    gap = 14.0 / density
+    gap = 20.0 / density
     x_lo, x_hi = ego.along(t_span[0]) - 45.0, ego.along(t_span[1]) + 140.0
     lanes: list[list[Car]] = []
     for heading in (+1, -1):
@@ -134,7 +134,7 @@ def make_traffic(rng: np.random.Generator, ego: Car, t_span: tuple[float, float]
     for heading in (+1, -1):
         for lat in LANES_M:
             queue: list[Car] = []
-            _queue(rng, queue, heading * lat, heading, -heading * stop, int(rng.integers(0, 5 * density + 1)))
+            _queue(rng, queue, heading * lat, heading, -heading * stop, int(rng.integers(0, 4 * density + 1)))
             lanes.append(queue)
             leaving: list[Car] = []  # cars that crossed before the light turned, moving away
             _fill_lane(rng, leaving, "B", heading * lat, heading, (stop, 70.0) if heading > 0 else (-70.0, -stop),

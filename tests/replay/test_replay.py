@@ -178,7 +178,14 @@ def test_record_keeps_what_it_got_on_sigint(ros_domain, tmp_path, small_mcap):
     topics = [c.topic for c in read_summary(small_mcap).channels]
     rec = subprocess.Popen([EMIFF, "record", *topics, "-o", str(out), "--discover-timeout", "30"],
                            env=ros_domain, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    replay(ros_domain, small_mcap, "--rate", "10")
+    # a second recorder that ends by itself after 2 vehicle images
+    out2 = tmp_path / "rec2.mcap"
+    rec2 = subprocess.Popen([EMIFF, "record", conv.VEHICLE_IMAGE, conv.VEHICLE_POSE, "-o", str(out2), "--count", "2",
+                             "--count-topic", conv.VEHICLE_IMAGE, "--discover-timeout", "30"],
+                            env=ros_domain, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    replay(ros_domain, small_mcap, "--rate", "4")
+    assert rec2.wait(timeout=30) == 0, rec2.stderr.read()
+    assert sum(1 for m in iter_raw(out2) if m.topic == conv.VEHICLE_IMAGE) == 2
     time.sleep(1.0)  # the last samples are acknowledged before replay exits; give the recorder a moment to write
     rec.send_signal(signal.SIGINT)
     stdout, stderr = rec.communicate(timeout=30)
@@ -197,3 +204,8 @@ def test_bad_input_is_one_line(ros_domain, tmp_path):
         res = subprocess.run([EMIFF, "replay", *args], env=ros_domain, capture_output=True, text=True, timeout=60)
         assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
         assert res.stderr.startswith("emiff replay:")
+    res = subprocess.run([EMIFF, "record", "/nobody/here", "-o", str(tmp_path / "r.mcap"), "--discover-timeout", "0.5"],
+                         env=ros_domain, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "/nobody/here" in res.stderr and "no publisher" in res.stderr
+    assert not list(tmp_path.glob("r.mcap*"))  # nothing recorded, nothing left

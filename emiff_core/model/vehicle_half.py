@@ -1,0 +1,127 @@
+"""The vehicle half: what `emiff_vehicle_node` runs (ARCHITECTURE.md §1, spec/emiff_model.md §2-§7).
+
+Vehicle path: backbone_v + neck_v (4 levels) -> MFC_v -> mean over scales = f_veh (§4).
+Infra path (from the received f_T): FC decoder (§3) -> MultiScaleBlock -> MFC_i -> MFS with q = GAP(f_veh)
+= f_inf (§4). Then CCM on both (§5), point-sampling of each side into the voxel grid, fusion (§6), 3D neck,
+anchor head (§7). EMIFF_B: P2 on both sides, no MCA/CCM/FC. veh_only: no infra path. inf_only: the infra
+path only, scales averaged (EMIFF_Inf has no vehicle query, §9).
+
+Vehicle-only fallback (a deviation from the paper, which fuses with a plain mean, §6): when no infra
+feature is there (`f_T=None`) or a frame's `infra_valid` is False, its infra view is removed. With
+`cfg.mask_aware_fusion` the fusion is a mean over the views that see each voxel, so a vehicle-only frame
+gets exactly its vehicle volume; without it the missing view counts as zeros, as the plain mean of the
+official model would see it. `cfg.infra_dropout` (training only) drops the infra view of a frame at
+that rate, so the fallback is trained rather than extrapolated.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from .backbone import ResNet, stage_channels
+from .ccm import CCM
+from .compressor import FCDecoder
+from .config import ModelConfig
+from .fpn import FPN
+from .head import AnchorHead, HeadOutput
+from .mca import MFC, mfs
+from .multiscale import MultiScaleBlock
+from .neck3d import ImVoxelNeck
+from .views import ViewBatch
+from .voxel import fuse_volumes, sample_view
+
+
+class VehicleHalf(nn.Module):
+    """forward(img_v (Tensor[B, 3, H_pad, W_pad]) | None, view_v, f_T (Tensor[B, c, h, w]) | None, view_i,
+    infra_valid (Tensor[B] bool) | None) -> HeadOutput."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        C = cfg.channels
+        if cfg.use_vehicle:
+            self.backbone = ResNet(cfg.depth, cfg.frozen_stages)
+            self.neck = FPN(stage_channels(cfg.depth), C)
+            self.mfc_v = MFC(C) if cfg.use_mca else None
+        if cfg.use_infra:
+            self.decoder = FCDecoder(C, cfg.fc_channels, cfg.fc_layers) if cfg.use_fc else None
+            self.ms_block = MultiScaleBlock(C) if cfg.use_mca else None
+            self.mfc_i = MFC(C) if cfg.use_mca else None
+        self.ccm = CCM(C, cfg.ccm_mid_channels) if cfg.use_ccm else None   # one module, both cameras (§5)
+        self.neck3d = ImVoxelNeck(C, cfg.neck_channels, cfg.n_voxels[2])
+        self.head = AnchorHead(cfg)
+
+    def vehicle_feature(self, img_v: Tensor) -> Tensor:
+        """(B, 3, H, W) -> f_veh (B, C, H/4, W/4): mean over scales of MFC_v (§4), or P2 for EMIFF_B."""
+        feats = self.backbone(img_v)
+        if self.mfc_v is None:
+            return self.neck(feats, p2_only=True)                               # (B, C, H/4, W/4)
+        return torch.stack(self.mfc_v(self.neck(feats)), 0).mean(0)  # (B, C, H/4, W/4)
+
+    def infra_feature(self, f_T: Tensor, f_veh: Tensor | None) -> Tensor:
+        """f_T (B, c, h, w) -> f_inf (B, C, H/4, W/4): decode, rebuild scales, MFC_i, MFS (§3, §4)."""
+        x = f_T if self.decoder is None else self.decoder(f_T)       # (B, C, H/4, W/4)
+        if self.mfc_i is None:
+            return x
+        hats = self.mfc_i(self.ms_block(x))                          # 4 x (B, C, H/4, W/4)
+        if f_veh is None:                                            # inf_only: plain mean over scales (§9)
+            return torch.stack(hats, 0).mean(0)
+        return mfs(f_veh, hats)
+
+    def _valid(self, infra_valid: Tensor | None, B: int, device: torch.device) -> Tensor:
+        """(B,) bool: frames whose infra view is used; infra_dropout applies in training only."""
+        valid = torch.ones(B, dtype=torch.bool, device=device) if infra_valid is None else infra_valid.to(device, torch.bool)
+        if valid.shape != (B,):
+            raise ValueError(f"infra_valid: expected shape ({B},), got {tuple(valid.shape)}")
+        if self.training and self.cfg.infra_dropout > 0 and self.cfg.use_vehicle:
+            valid = valid & (torch.rand(B, device=device) >= self.cfg.infra_dropout)
+        return valid
+
+    def features(self, img_v: Tensor | None, view_v: ViewBatch | None, f_T: Tensor | None,
+                 view_i: ViewBatch | None) -> tuple[Tensor | None, Tensor | None]:
+        """The two image features after CCM (each (B, C, H/4, W/4), or None for a side that is absent)."""
+        cfg = self.cfg
+        if cfg.use_vehicle and (img_v is None or view_v is None):
+            raise ValueError(f"variant {cfg.variant!r}: img_v and view_v are required")
+        if not cfg.use_vehicle and f_T is None:
+            raise ValueError("variant 'inf_only': f_T is required")
+        if f_T is not None and cfg.use_infra and view_i is None:
+            raise ValueError("f_T given without view_i (the infrastructure camera)")
+        f_veh = self.vehicle_feature(img_v) if cfg.use_vehicle else None
+        f_inf = self.infra_feature(f_T, f_veh) if (cfg.use_infra and f_T is not None) else None
+        if self.ccm is not None:
+            pairs = [(f, v) for f, v in ((f_veh, view_v), (f_inf, view_i)) if f is not None]
+            outs = self.ccm([f for f, _ in pairs], [v for _, v in pairs])
+            f_veh, f_inf = outs[0], (outs[1] if f_inf is not None else None)
+        return f_veh, f_inf
+
+    def fuse(self, f_veh: Tensor | None, view_v: ViewBatch | None, f_inf: Tensor | None,
+             view_i: ViewBatch | None, infra_valid: Tensor | None) -> Tensor:
+        """Point-sample each side and fuse (§6): (B, C, X, Y, Z)."""
+        vols, masks = [], []
+        if f_veh is not None:
+            vol, mask = sample_view(f_veh, view_v, self.cfg)         # (B, C, X, Y, Z), (B, 1, X, Y, Z)
+            vols.append(vol)
+            masks.append(mask)
+        if f_inf is not None:
+            vol, mask = sample_view(f_inf, view_i, self.cfg)
+            if f_veh is not None:
+                keep = self._valid(infra_valid, vol.shape[0], vol.device).to(vol.dtype)[:, None, None, None, None]
+                vol, mask = vol * keep, mask * keep
+            vols.append(vol)
+            masks.append(mask)
+        # plain mean (mask_aware off): a missing infra view still counts as a (zero) view, as in training
+        n_views = 2 if (self.cfg.use_infra and self.cfg.use_vehicle) else 1
+        return fuse_volumes(vols, masks, self.cfg.mask_aware_fusion, n_views=n_views)
+
+    def forward(self, img_v: Tensor | None, view_v: ViewBatch | None, f_T: Tensor | None = None,
+                view_i: ViewBatch | None = None, infra_valid: Tensor | None = None) -> HeadOutput:
+        f_veh, f_inf = self.features(img_v, view_v, f_T, view_i)
+        vol = self.fuse(f_veh, view_v, f_inf, view_i, infra_valid)  # (B, C, X, Y, Z)
+        return self.head(self.neck3d(vol))                           # BEV (B, C3, Y, X) -> head
+
+    @torch.no_grad()
+    def predict(self, img_v: Tensor | None, view_v: ViewBatch | None, f_T: Tensor | None = None,
+                view_i: ViewBatch | None = None, infra_valid: Tensor | None = None):
+        """Boxes per frame (list of Detections) in vehicle_lidar, after rotated NMS (§7)."""
+        return self.head.predict(self.forward(img_v, view_v, f_T, view_i, infra_valid))

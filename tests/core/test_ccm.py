@@ -1,0 +1,61 @@
+"""CCM (emiff_core/model/ccm.py): the camera 16-vector by hand, including the flip quirk (§5), and the module."""
+import torch
+
+from emiff_core.model.ccm import CCM, camera_vector
+from emiff_core.model.views import ViewBatch
+
+
+def _views():
+    K = torch.tensor([[[1000.0, 0.0, 960.0], [0.0, 1100.0, 540.0], [0.0, 0.0, 1.0]],
+                      [[2000.0, 0.0, 950.0], [0.0, 2100.0, 530.0], [0.0, 0.0, 1.0]]])
+    E = torch.eye(4).repeat(2, 1, 1)
+    E[0, :3, :3] = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    E[0, :3, 3] = torch.tensor([0.5, 1.5, -2.0])
+    E[1, :3, 3] = torch.tensor([10.0, -20.0, 30.0])
+    return ViewBatch(K=K, E=E, scale=torch.tensor([[0.5, 0.5], [0.25, 0.3]]), flip=torch.tensor([False, True]),
+                     img_w=torch.tensor([960.0, 480.0]), pad_hw=(544, 960))
+
+
+def test_camera_vector_by_hand_with_flip_quirk():
+    v = camera_vector(_views())
+    # frame 0, no flip: [sw*fx, sh*fy, sw*cx, sh*cy] then [R|t] row-major
+    assert v[0].tolist() == [500.0, 550.0, 480.0, 270.0,
+                             0.0, -1.0, 0.0, 0.5, 0.0, 0.0, -1.0, 1.5, 1.0, 0.0, 0.0, -2.0]
+    # frame 1, flipped: ida row0 = (-sw, 0, 0, W_img) times K4 (4th column 0) -> fx' = -sw*fx, cx' = -sw*cx
+    expect = [-0.25 * 2000.0, 0.3 * 2100.0, -0.25 * 950.0, 0.3 * 530.0,
+              1.0, 0.0, 0.0, 10.0, 0.0, 1.0, 0.0, -20.0, 0.0, 0.0, 1.0, 30.0]
+    torch.testing.assert_close(v[1], torch.tensor(expect))
+    # and it is exactly ida @ K4 of the official code
+    sw, sh, W = 0.25, 0.3, 480.0
+    ida = torch.tensor([[-sw, 0, 0, W], [0, sh, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    K4 = torch.eye(4)
+    K4[:3, :3] = _views().K[1]
+    K4[:3, 3] = 0
+    M = ida @ K4
+    torch.testing.assert_close(v[1, :4], torch.stack([M[0, 0], M[1, 1], M[0, 2], M[1, 2]]))
+
+
+def test_ccm_param_count_and_shared_module_shapes():
+    assert sum(p.numel() for p in CCM(64, 64).parameters()) == 54816   # §11
+    torch.manual_seed(0)
+    ccm = CCM(8, 8).eval()
+    f_v, f_i = torch.randn(2, 8, 5, 6), torch.randn(2, 8, 5, 6)
+    out_v, out_i = ccm([f_v, f_i], [_views(), _views()])
+    assert out_v.shape == out_i.shape == (2, 8, 5, 6)
+    # manual composition: same weights for both cameras; mask from the (eval-mode BN-normalised) vector
+    vec = camera_vector(_views())
+    m = ccm.se(ccm.mlp(ccm.bn_cam(vec)))
+    torch.testing.assert_close(out_i, ccm.out(ccm.feat(f_i) * m[:, :, None, None]))
+    torch.testing.assert_close(out_v, ccm.out(ccm.feat(f_v) * m[:, :, None, None]))
+
+
+def test_ccm_mask_depends_on_the_camera():
+    torch.manual_seed(1)
+    ccm = CCM(8, 8).eval()
+    ccm.bn_cam.running_var.fill_(1e4)       # keep the normalised vector in a non-saturated range
+    f = torch.randn(2, 8, 4, 4)
+    a = ccm([f], [_views()])[0]
+    v2 = _views()
+    v2.E[:, :3, 3] += 50.0                   # move the cameras: the channel mask must change
+    b = ccm([f], [v2])[0]
+    assert not torch.allclose(a, b)

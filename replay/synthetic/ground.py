@@ -37,7 +37,7 @@ def _wrap_blur(a: np.ndarray, sigma: float) -> np.ndarray:
 
 def _lookup(tile: np.ndarray, x: np.ndarray, y: np.ndarray, texel_m: float) -> np.ndarray:
     n = tile.shape[0]
-    return tile[np.floor(x / texel_m).astype(np.int64) % n, np.floor(y / texel_m).astype(np.int64) % n]
+    return tile[np.floor(x / texel_m).astype(np.int32) & (n - 1), np.floor(y / texel_m).astype(np.int32) & (n - 1)]  # n = 2^j
 
 
 def _road_lines(along: np.ndarray, across: np.ndarray, outer_m: float) -> tuple[np.ndarray, np.ndarray]:

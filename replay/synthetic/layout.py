@@ -116,10 +116,11 @@ def _vehicle_files(root: Path, scene: Scene, k: int, vid: str, ids: np.ndarray) 
     seen = [i for i in others if stats[i] is not None and np.hypot(*scene.cars_in_lidar(k)[i, :2]) < 150]
     b = boxes_in(inv_T(T_L_lidar), scene.boxes_L(t_img))
     _dump(side / f"label/camera/{vid}.json", [single_label(scene.cars[i].kind, b[i], stats[i], T_cam_lidar) for i in seen])
-    # label/lidar: all cars around the vehicle at the point-cloud time, in that sweep's LiDAR frame
+    # label/lidar: all cars around the vehicle at the point-cloud time, in that sweep's LiDAR frame; the
+    # margin over scene.labelled's range keeps every cooperative object in it despite tens of ms of motion
     T_L_lidar_p = scene.T_L_lidar(t_pcd)
     b = boxes_in(inv_T(T_L_lidar_p), scene.boxes_L(t_pcd))
-    near = [i for i in others if abs(b[i, 0]) <= 120 and abs(b[i, 1]) <= 60]
+    near = [i for i in others if abs(b[i, 0]) <= 125 and abs(b[i, 1]) <= 65]
     _dump(side / f"label/lidar/{vid}.json",
           [single_label(scene.cars[i].kind, b[i], stats[i] if stats.get(i) else None, T_cam_lidar) for i in near])
     rng = np.random.default_rng([scene.seed, 5, scene.index, k])

@@ -188,7 +188,8 @@ def _ground_layer(scene: Scene, cam: Camera, T_cam_L: np.ndarray) -> tuple[np.nd
     with np.errstate(divide="ignore"):
         t = np.where(rays[..., 2] < -1e-4, -o[2] / rays[..., 2], np.inf)                     # ray length, z_cam=t
     ground = t < 2000
-    hit = o[:2] + rays[ground][:, :2] * t[ground][:, None]
+    # float32 is plenty for shading (L coordinates are within ~2 km of the crossing) and twice as fast
+    hit = (o[:2] + rays[ground][:, :2] * t[ground][:, None]).astype(np.float32)
     img = np.empty((cam.height, cam.width, 3), np.float32)
     img[~ground] = sky_colour(rays[~ground])
     img[ground] = ground_colour(hit[:, 0], hit[:, 1], texture(scene.texture_seed))

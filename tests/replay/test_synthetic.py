@@ -310,3 +310,18 @@ def test_reader_load_pairs_sees_the_same_pixels(data):
                     assert z[0] > 0 and ids[side][w, u] == car + 1
                     checked += 1
     assert checked >= 10
+
+
+def test_traffic_in_range_and_not_overlapping(data):
+    """10-40 cars in the vehicle's 0-100 m range (centres, vehicle LiDAR frame via the written calibration);
+    no two boxes overlap in bird's eye view."""
+    for p in _pairs(data):
+        w8 = np.array([lab["world_8_points"] for lab in p["labels"]], float)          # (N,8,3)
+        T = np.linalg.inv(p["T_world_lidar"])
+        c = w8.mean(1) @ T[:3, :3].T + T[:3, 3]
+        assert 10 <= int(((c[:, 0] >= 0) & (c[:, 0] <= 100) & (np.abs(c[:, 1]) < 40)).sum()) <= 40
+        feet = (w8[:, :4, :2] - w8[:, :1, :2].mean(0)).astype(np.float32)             # bottom faces, local origin
+        for a in range(len(feet)):
+            for b in range(a + 1, len(feet)):
+                area, _ = cv2.intersectConvexConvex(feet[a], feet[b])
+                assert area < 1e-3, (p["vid"], a, b, area)

@@ -6,10 +6,13 @@ log-time spacing divided by --rate. Publishers are RELIABLE (replay/qos.py), and
 message the player waits (up to --wait-subscribers) until every publisher has a matched reader, so no
 frame is lost to discovery. --lock-step TOPIC waits after each vehicle image for the response with that
 image's stamp (the vehicle node's detections), counting timeouts; the clock is paused while waiting.
+The wait starts once that vehicle frame is out (the image's camera_info and poses too; the whole pair
+for converter files), since a responder needs all of them.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -76,17 +79,20 @@ class _Restamper:
         self.header_first = bool(fields) and fields[0] == ("header", "std_msgs/Header")
         self.markers = type_name == "visualization_msgs/msg/MarkerArray"
 
-    def __call__(self, data: bytes, stamp_ns: int) -> bytes:
+    def __call__(self, data: bytes) -> tuple[bytes, int]:
+        """(restamped bytes, the stamp): the wall time is read as late as possible before publish."""
         if self.header_first:
-            return restamp_cdr(data, stamp_ns)
+            stamp = time.time_ns()
+            return restamp_cdr(data, stamp), stamp
         if self.markers:
             from rclpy.serialization import deserialize_message, serialize_message
             from msg_codec.camera import ns_to_stamp
             msg = deserialize_message(data, self.cls)
+            stamp = time.time_ns()
             for m in msg.markers:
-                m.header.stamp = ns_to_stamp(stamp_ns)
-            return serialize_message(msg)
-        return data  # no stamp to rewrite
+                m.header.stamp = ns_to_stamp(stamp)
+            return serialize_message(msg), stamp
+        return data, time.time_ns()  # no stamp to rewrite
 
 
 class _LockStep:
@@ -96,7 +102,7 @@ class _LockStep:
         from replay.qos import DETECTIONS
         self._cond = threading.Condition()
         self._stamps: deque[int | None] = deque()
-        node.create_subscription(msg_class(type_name), topic, self._on_msg, DETECTIONS)
+        self.sub = node.create_subscription(msg_class(type_name), topic, self._on_msg, DETECTIONS)
 
     def _on_msg(self, msg) -> None:
         with self._cond:
@@ -120,6 +126,17 @@ class _LockStep:
         return False
 
 
+def _vehicle_stamps(pairs_meta: dict[str, str] | None, path: str) -> list[int]:
+    """Vehicle stamps from the converter's `emiff.pairs` metadata (replay/convert.py), [] without it."""
+    if pairs_meta is None:
+        return []
+    try:
+        return [int(row[0]) for row in json.loads(pairs_meta["pairs"])]
+    except (KeyError, ValueError, TypeError, IndexError) as e:
+        raise McapIOError(f"{path}: metadata emiff.pairs is malformed ({e!r}); expected a JSON list of "
+                          f"[vehicle_stamp_ns, vehicle_id, infra_id, infra_stamp_ns]") from e
+
+
 class Player:
     def __init__(self, node, path: str, opts: PlayOptions, stop: threading.Event):
         from replay.convert import METADATA_PAIRS
@@ -132,7 +149,9 @@ class Player:
         if missing:
             raise McapIOError(f"{path}: no topic {', '.join(missing)}; it has {', '.join(sorted(types))}")
         self.topics = [t for t in types if opts.topics is None or t in opts.topics]
-        self.grouped = METADATA_PAIRS in read_metadata(path)  # converter file: sequence = pair index
+        pairs_meta = read_metadata(path).get(METADATA_PAIRS)
+        self.grouped = pairs_meta is not None  # converter file: sequence = pair index
+        self.vehicle_stamps = _vehicle_stamps(pairs_meta, path)
         self.pubs = {t: node.create_publisher(msg_class(types[t]), t, REPLAY_PUB) for t in self.topics}
         self.restampers = {t: _Restamper(types[t]) for t in self.topics} if opts.restamp else {}
         self.clock_pub = None
@@ -143,19 +162,29 @@ class Player:
         self.stats = PlayStats()
 
     def wait_for_subscribers(self) -> None:
-        """Until every publisher has a matched reader (or the timeout): nothing lost to discovery."""
+        """Until every publisher has a matched reader, and the lock-step reader a matched writer (or the
+        timeout): nothing lost to discovery."""
         deadline = time.monotonic() + self.opts.wait_subscribers_s
         pubs = list(self.pubs.values()) + ([self.clock_pub] if self.clock_pub else [])
-        while not self.stop.is_set() and time.monotonic() < deadline:
-            if all(p.get_subscription_count() > 0 for p in pubs):
-                return
+
+        def lonely() -> list[str]:
+            out = [p.topic_name for p in pubs if p.get_subscription_count() == 0]
+            if self.lock is not None and self.lock.sub.get_publisher_count() == 0:
+                out.append(f"{self.opts.lock_step} (lock-step, no publisher)")
+            return out
+        while not self.stop.is_set() and time.monotonic() < deadline and lonely():
             self.stop.wait(0.05)
-        lonely = [p.topic_name for p in pubs if p.get_subscription_count() == 0]
-        if lonely and self.opts.wait_subscribers_s > 0:
-            self.node.get_logger().info(f"no subscriber after {self.opts.wait_subscribers_s:.1f} s on {', '.join(lonely)}")
+        if lonely() and self.opts.wait_subscribers_s > 0:
+            self.node.get_logger().info(f"no subscriber after {self.opts.wait_subscribers_s:.1f} s on {', '.join(lonely())}")
 
     def _pass_span_ns(self, first_ns: int) -> int:
-        """Log time one pass lasts, plus one frame gap, so that looped passes keep the frame rate."""
+        """Log-time offset between looped passes, so that vehicle frames keep their period across the seam:
+        (last - first vehicle stamp) + the median vehicle frame period, from the converter's pair list;
+        for other files the file's span plus its mean vehicle frame gap."""
+        v = sorted(s for s in self.vehicle_stamps if s >= first_ns)
+        if len(v) > 1:
+            gaps = sorted(b - a for a, b in zip(v, v[1:]))
+            return v[-1] - v[0] + max(gaps[len(gaps) // 2], 1)
         n_vehicle = next((c.count for c in self.summary.channels if c.topic == VEHICLE_IMAGE), 0)
         span = max(self.summary.end_ns - first_ns, 0)
         gap = span // (n_vehicle - 1) if n_vehicle > 1 else _LOOP_GAP_NS
@@ -163,6 +192,7 @@ class Player:
 
     def run(self) -> PlayStats:
         self.wait_for_subscribers()
+        t0 = time.monotonic()
         start_ns = self.summary.start_ns + int(self.opts.start_s * 1e9)
         pass_span = self._pass_span_ns(start_ns)
         t0_wall = time.monotonic_ns()
@@ -172,6 +202,7 @@ class Player:
             self.stats.passes += 1
             if not self.opts.loop or self.stats.vehicle_frames == 0:
                 break
+        self.stats.elapsed_s = time.monotonic() - t0  # from the first message, discovery wait excluded
         return self.stats
 
     def _limit_reached(self) -> bool:
@@ -182,11 +213,15 @@ class Player:
         first_seq = None
         remaining = None if self.opts.limit is None else self.opts.limit - self.stats.vehicle_frames
         last_clock = None
+        awaited = None  # (stamp sent, RawMessage) of the vehicle image whose response is due once its frame is out
         for msg in iter_raw(self.path, self.topics):
             if self.stop.is_set():
                 break
             if msg.log_time_ns < start_ns:
                 continue
+            if awaited is not None and self._frame_done(awaited[1], msg):
+                t0_wall += self._lock_wait(awaited[0])
+                awaited = None
             first_seq = msg.sequence if first_seq is None else first_seq
             if remaining is not None and not self._within_limit(msg, first_seq, remaining):
                 if self.grouped:
@@ -204,8 +239,17 @@ class Player:
             if msg.topic == VEHICLE_IMAGE:
                 self.stats.vehicle_frames += 1
                 if self.lock is not None:
-                    t0_wall += self._lock_wait(sent_stamp)
+                    awaited = (sent_stamp, msg)
+        if awaited is not None and not self.stop.is_set():
+            t0_wall += self._lock_wait(awaited[0])
         return t0_wall
+
+    def _frame_done(self, image: RawMessage, msg: RawMessage) -> bool:
+        """Lock-step waits once the vehicle frame is out: its camera_info and poses follow the image at the
+        same stamp, and a responder needs them all (converter files: the whole pair, i.e. the same sequence)."""
+        if self.grouped:
+            return msg.sequence != image.sequence
+        return msg.log_time_ns != image.log_time_ns
 
     def _within_limit(self, msg: RawMessage, first_seq: int, remaining: int) -> bool:
         """Converter files: the pair index (sequence) decides. Others: stop at the vehicle frame after the last."""
@@ -224,11 +268,9 @@ class Player:
 
     def _publish(self, msg: RawMessage) -> int:
         """Publish the raw bytes (restamped when asked); returns the stamp that went out."""
-        data = msg.data
-        stamp = msg.log_time_ns
-        if self.opts.restamp:
-            stamp = time.time_ns()  # publish wall time: receivers measure latency against it
-            data = self.restampers[msg.topic](data, stamp)
+        data, stamp = msg.data, msg.log_time_ns
+        if self.opts.restamp:  # publish wall time: receivers measure latency against it
+            data, stamp = self.restampers[msg.topic](data)
         self.pubs[msg.topic].publish(data)
         self.stats.published[msg.topic] += 1
         return stamp
@@ -311,10 +353,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         player = Player(node, a.mcap, opts, stop)
         spinner.start()
-        t0 = time.monotonic()
         stats = player.run()
         player.flush()
-        stats.elapsed_s = time.monotonic() - t0
     except McapIOError as e:
         print(f"emiff replay: {e}", file=sys.stderr)
         return 2

@@ -134,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.limit is not None and a.limit < 1:
         print(f"emiff convert: --limit {a.limit}: expected a positive number of pairs", file=sys.stderr)
         return 2
+    if a.async_k < 0:
+        print(f"emiff convert: --async-k {a.async_k}: expected an integer >= 0", file=sys.stderr)
+        return 2
     try:
         writer = convert(a.root, a.out, a.split, a.split_file, a.async_k, a.limit, progress=not a.no_progress)
     except DatasetError as e:

@@ -115,10 +115,17 @@ class ModelConfig:
 # Presets: short overrides of the paper defaults. Copy one and edit it to make your own.
 PRESETS: dict[str, dict] = {
     "paper": {},
-    # Same architecture, sized for about one frame per second on 2 CPU cores at batch 1.
-    "lite": dict(depth=18, channels=32, image_size=(480, 270), train_scales=((456, 256), (504, 284)),
-                 n_voxels=(124, 144, 8), neck_channels=64, ccm_mid_channels=32, ccr=32),
-    # Seconds per step: tests and CI.
+    # Same architecture, smaller (sized with `emiff model --preset lite`, counted MACs per frame): R18 and C=32
+    # (the FC still sends c=1 channel, CCR 32); images at 1/5 of DAIR's 1920x1080 (384x216, padded 384x224),
+    # train scales +-5% as in the paper's 'range' (§1); a 62x72x4 grid (1.49 x 1.10 x 0.96 m cells over the
+    # paper's range; z 4 -> 2 -> 1, so the neck's last conv has kz=1) and a 32-channel BEV. About 9.4 GMACs a
+    # frame (2D 7.8 G, 3D neck 1.6 G): inference well under 1 s and a batch-2 training step of a couple of
+    # seconds on 2 CPU cores, i.e. thousands of steps in an hour. The old 124x144x8 grid cost 25 G in the
+    # 3D neck alone.
+    "lite": dict(depth=18, channels=32, image_size=(384, 216), train_scales=((365, 205), (403, 227)),
+                 n_voxels=(62, 72, 4), neck_channels=32, ccm_mid_channels=32, ccr=32),
+    # Seconds per step: tests and CI. About 2 GMACs a frame. Its 3 m cells are too coarse for most cars to
+    # get a positive anchor; tests that need positives place the box on an anchor.
     "tiny": dict(depth=18, channels=16, image_size=(192, 108), train_scales=((184, 104), (200, 112)),
                  n_voxels=(31, 36, 4), neck_channels=32, ccm_mid_channels=16, ccr=16),
 }

@@ -168,13 +168,14 @@ class Batch:
     """A collated batch of B pairs: the model's input plus the targets."""
     vehicle_ids: list[str]
     veh_img: Tensor                 # (B, 3, H_pad, W_pad)
-    inf_img: Tensor                 # (B, 3, H_pad_i, W_pad_i)
+    inf_img: Tensor | None          # (B, 3, H_pad_i, W_pad_i); None: no infrastructure image
     veh: ViewBatch
     inf: ViewBatch
     gt_boxes: list[Tensor]          # B x (N_b, 7) float32
 
     def to(self, device) -> "Batch":
-        return Batch(self.vehicle_ids, self.veh_img.to(device), self.inf_img.to(device), self.veh.to(device),
+        inf_img = None if self.inf_img is None else self.inf_img.to(device)  # None: vehicle-only run
+        return Batch(self.vehicle_ids, self.veh_img.to(device), inf_img, self.veh.to(device),
                      self.inf.to(device), [g.to(device) for g in self.gt_boxes])
 
 

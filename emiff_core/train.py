@@ -1,0 +1,301 @@
+"""`emiff train`: train a preset/variant on a DAIR-V2X-C folder, on CPU, one GPU (AMP) or many (torchrun DDP).
+
+Defaults are the official schedule (spec/emiff_model.md §1): AdamW lr 1e-4, weight decay 1e-4, backbone
+lr x0.1, grad clip L2 35, step LR x0.1 at epochs 8 and 11 of 12 (no warmup), RepeatDataset x3, batch 1 per
+GPU, multi-scale resize + synchronised flip, filter_empty_gt redraws. Shorter runs scale the milestones
+(8/12 and 11/12 of --epochs).
+
+Determinism: model init from --seed (identical on every rank, and DDP broadcasts rank 0 anyway);
+augmentation keyed by (seed, epoch, index) in the dataset; the global RNGs reseeded at every step from
+(seed, rank, step). A run stopped at any step (--max-steps) and resumed with --resume therefore follows
+the same loss curve as an uninterrupted one.
+
+    emiff train --preset lite --data DAIR_ROOT --out runs/lite
+    python -m torch.distributed.run --nproc_per_node 4 -m emiff_core.train --preset paper --data DAIR_ROOT
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import random
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DataLoader, DistributedSampler
+
+from emiff_core.checkpoint import load_checkpoint, save_checkpoint
+from emiff_core.data.pipeline import PairDataset, make_collate
+from emiff_core.device import DEVICE_CHOICES, autocast, make_grad_scaler, pick_device, resolve_amp
+from emiff_core.model.config import PRESETS, VARIANTS, ModelConfig, resolve
+from emiff_core.train_loop import Progress, forward_loss, make_model, make_optimizer, milestones
+
+DEFAULT_EPOCHS = 12
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="emiff train", description="train EMIFF on a DAIR-V2X-C folder (§1 schedule)")
+    p.add_argument("--preset", choices=list(PRESETS), default="lite")
+    p.add_argument("--variant", choices=list(VARIANTS), default="emiff")
+    p.add_argument("--data", required=True, help="DAIR-V2X-C root (cooperative-vehicle-infrastructure/)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=JSON",
+                   help="override a ModelConfig field, value in JSON (e.g. --set infra_dropout=0 "
+                        "--set 'image_size=[240,135]'); unknown keys are rejected")
+    p.add_argument("--split", default="train")
+    p.add_argument("--split-file", default=None, help="cooperative-split-data.json (default: the reader's choice)")
+    p.add_argument("--limit", type=int, default=None, help="use only the first N pairs of the split")
+    p.add_argument("--out", default="runs/train")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS)
+    p.add_argument("--repeat", type=int, default=3, help="passes over the split per epoch (RepeatDataset)")
+    p.add_argument("--batch-size", type=int, default=1, help="per process")
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--backbone-lr-mult", type=float, default=0.1)
+    p.add_argument("--clip", type=float, default=35.0, help="max L2 norm of the gradient")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--device", choices=DEVICE_CHOICES, default="auto")
+    p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=None,
+                   help="CUDA mixed precision (bf16, else fp16 + GradScaler); default on for CUDA, off for CPU")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this global step (saves OUT/last.pt)")
+    p.add_argument("--wire", default=None, help="simulate the link in training: fp32, fp16, int8 ... (model2d)")
+    p.add_argument("--log-every", type=int, default=10, help="progress line every N steps when stderr is no tty")
+    p.add_argument("--debug-rank-state", action="store_true", help=argparse.SUPPRESS)  # tests: per-rank hash
+    return p
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """['infra_dropout=0', 'image_size=[240,135]'] -> {'infra_dropout': 0, 'image_size': [240, 135]} (JSON values)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        try:
+            if not sep or not key:
+                raise ValueError
+            out[key.strip()] = json.loads(value)
+        except ValueError:
+            raise ValueError(f"--set {item!r}: expected KEY=JSON, e.g. infra_dropout=0 or 'image_size=[240,135]'") from None
+    return out
+
+
+# ---------------------------------------------------------------- distributed (nanoGPT style)
+def setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
+    """(rank, world_size, device). torchrun sets RANK/WORLD_SIZE/LOCAL_RANK; nccl on GPU, gloo on CPU."""
+    if int(os.environ.get("WORLD_SIZE", "1")) == 1:
+        return 0, 1, pick_device(device_name)
+    local_rank = int(os.environ["LOCAL_RANK"])
+    device = pick_device(device_name, local_rank)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return dist.get_rank(), dist.get_world_size(), device
+
+
+def reduce_mean(values: dict[str, float], world: int, device: torch.device) -> dict[str, float]:
+    """All-reduce the logged losses so rank 0 logs the mean over ranks."""
+    if world == 1:
+        return values
+    t = torch.tensor(list(values.values()), dtype=torch.float64, device=device)
+    dist.all_reduce(t)
+    return dict(zip(values, (t / world).tolist()))
+
+
+def sync_buffers(model: nn.Module, world: int) -> None:
+    """BN running stats: every rank takes rank 0's (DDP does this at each forward; we also do it before a save)."""
+    if world > 1:
+        for b in model.buffers():
+            dist.broadcast(b.data, 0)
+
+
+# ---------------------------------------------------------------- seeding
+def reseed(seed: int, rank: int, step: int) -> None:
+    """Reseed the global RNGs (infra dropout etc.) from (seed, rank, step): resuming at any step is exact."""
+    s = int(np.random.SeedSequence([seed, rank, step]).generate_state(1)[0])
+    torch.manual_seed(s)
+    np.random.seed(s)
+    random.seed(s)
+
+
+def worker_init(worker_id: int) -> None:
+    """Seed each DataLoader worker from torch's per-worker seed (itself from seed, rank and epoch)."""
+    s = torch.initial_seed() % 2**32
+    np.random.seed(s)
+    random.seed(s)
+
+
+def epoch_loader(ds: PairDataset, args, rank: int, world: int, epoch: int, skip_batches: int) -> DataLoader:
+    """This rank's batches of `epoch`, the first `skip_batches` left out (resume mid-epoch)."""
+    ds.set_epoch(epoch)
+    sampler = DistributedSampler(ds, num_replicas=world, rank=rank, shuffle=True, seed=args.seed)
+    sampler.set_epoch(epoch)
+    indices = list(sampler)[skip_batches * args.batch_size:]
+    g = torch.Generator().manual_seed(args.seed * 100_003 + rank * 1009 + epoch)
+    return DataLoader(ds, batch_size=args.batch_size, sampler=indices, num_workers=args.workers,
+                      collate_fn=make_collate(ds.cfg.pad_divisor), worker_init_fn=worker_init, generator=g,
+                      pin_memory=torch.cuda.is_available())
+
+
+# ---------------------------------------------------------------- checkpoints of a run
+def train_state(opt, sched, step: int, epoch: int, batch_in_epoch: int, args, world: int) -> dict:
+    return {"optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step, "epoch": epoch,
+            "batch_in_epoch": batch_in_epoch, "rng": {"scheme": "SeedSequence([seed, rank, step]) per step",
+                                                      "seed": args.seed, "world_size": world},
+            "args": {k: v for k, v in vars(args).items() if k != "debug_rank_state"}}
+
+
+def state_hash(model: nn.Module) -> str:
+    h = hashlib.sha256()
+    for k, v in sorted(model.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def resume_from(out: Path, model: nn.Module, opt, sched, cfg: ModelConfig) -> tuple[int, int, int]:
+    """Load OUT/last.pt into model/optimizer/scheduler -> (step, epoch, batch_in_epoch)."""
+    ck_cfg, state, extra = load_checkpoint(out / "last.pt")
+    if ck_cfg != cfg:
+        raise ValueError(f"{out / 'last.pt'}: config differs from this run's ({ck_cfg.preset}/{ck_cfg.variant} "
+                         f"vs {cfg.preset}/{cfg.variant}); resume with the same --preset/--variant")
+    model.load_state_dict(state)
+    opt.load_state_dict(extra["optimizer"])
+    sched.load_state_dict(extra["scheduler"])
+    return int(extra["step"]), int(extra["epoch"]), int(extra["batch_in_epoch"])
+
+
+# ---------------------------------------------------------------- the loop
+def train_step(model, ddp, batch, opt, scaler, args, device, amp: bool) -> dict[str, float]:
+    """One optimizer step -> logged values (losses, grad_norm)."""
+    batch = batch.to(device)
+    with autocast(device, amp):
+        losses = forward_loss(ddp, model, batch)
+    total = losses["loss"]
+    opt.zero_grad(set_to_none=True)
+    if scaler is not None:
+        scaler.scale(total).backward()
+        scaler.unscale_(opt)
+    else:
+        total.backward()
+    params = [p for g in opt.param_groups for p in g["params"]]
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, args.clip)
+    if scaler is not None:
+        scaler.step(opt)
+        scaler.update()
+    else:
+        opt.step()
+    logged = {k: float(v.detach()) for k, v in losses.items()}
+    logged["grad_norm"] = float(grad_norm)
+    return logged
+
+
+def run(args) -> int:
+    rank, world, device = setup_distributed(args.device)
+    amp = resolve_amp(args.amp, device)
+    out = Path(args.out)
+    cfg = resolve(args.preset, args.variant, **parse_overrides(args.overrides))
+    from emiff_core.data import load_pairs  # the reader (imported late: `emiff train --help` stays fast)
+    pairs = load_pairs(args.data, split=args.split, split_file=args.split_file, limit=args.limit)
+    ds = PairDataset(pairs, cfg, train=True, seed=args.seed, repeat=args.repeat)
+    steps_per_epoch = math.ceil(math.ceil(len(ds) / world) / args.batch_size)
+    torch.manual_seed(args.seed)  # identical init on every rank
+    model = make_model(cfg, args.wire).to(device)
+    ddp = model
+    if world > 1:  # find_unused_parameters as the official config (§1)
+        ddp = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                                  find_unused_parameters=True)
+    opt = make_optimizer(model, args.lr, args.weight_decay, args.backbone_lr_mult)
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones(args.epochs), gamma=0.1)
+    scaler = make_grad_scaler(device, amp)
+    step, epoch, skip = resume_from(out, model, opt, sched, cfg) if args.resume else (0, 0, 0)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(
+            {"model": cfg.to_dict(), "args": vars(args), "world_size": world, "device": str(device), "amp": amp,
+             "pairs": len(pairs), "steps_per_epoch": steps_per_epoch, "milestones": milestones(args.epochs)}, indent=2))
+    total_steps = steps_per_epoch * args.epochs if args.max_steps is None else min(
+        args.max_steps, steps_per_epoch * args.epochs)
+    progress = Progress(total_steps, step, args.log_every) if rank == 0 else None
+    log = open(out / "metrics.jsonl", "a") if rank == 0 else None
+    try:
+        step = _epochs(args, cfg, ds, model, ddp, opt, sched, scaler, device, amp, rank, world, out,
+                       steps_per_epoch, total_steps, step, epoch, skip, progress, log)
+    finally:
+        if log is not None:
+            log.close()
+        if progress is not None:
+            progress.close()
+    if args.debug_rank_state:
+        sync_buffers(model, world)
+        (out / f"rank{rank}_state.json").write_text(json.dumps({"step": step, "sha256": state_hash(model)}))
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return 0
+
+
+def _epochs(args, cfg, ds, model, ddp, opt, sched, scaler, device, amp, rank, world, out, steps_per_epoch,
+            total_steps, step, epoch, skip, progress, log) -> int:
+    """The epoch loop; returns the last global step done."""
+    model.train()
+    while epoch < args.epochs and step < total_steps:
+        b = skip
+        for batch in epoch_loader(ds, args, rank, world, epoch, skip):
+            reseed(args.seed, rank, step)
+            t0 = time.perf_counter()
+            logged = reduce_mean(train_step(model, ddp, batch, opt, scaler, args, device, amp), world, device)
+            step, b = step + 1, b + 1
+            if rank == 0:
+                rec = {"step": step, "epoch": epoch + b / steps_per_epoch, **logged, "lr": opt.param_groups[0]["lr"],
+                       "time_s": time.perf_counter() - t0}
+                log.write(json.dumps(rec) + "\n")
+                log.flush()
+                progress.update(step, epoch, rec)
+            if step >= total_steps:
+                break
+        skip = 0
+        if b >= steps_per_epoch:  # a whole epoch: next LR, epoch_K.pt
+            epoch, b = epoch + 1, 0
+            sched.step()
+        _save(model, cfg, opt, sched, step, epoch, b, args, world, rank, out, epoch_end=(b == 0))
+    return step
+
+
+def _save(model, cfg, opt, sched, step, epoch, b, args, world, rank, out, epoch_end: bool) -> None:
+    sync_buffers(model, world)
+    if rank != 0:
+        return
+    extra = train_state(opt, sched, step, epoch, b, args, world)
+    if not epoch_end:
+        save_checkpoint(out / "last.pt", model, cfg, extra)
+        return
+    path = save_checkpoint(out / f"epoch_{epoch}.pt", model, cfg, extra)
+    tmp = out / "last.pt.tmp"  # last.pt = the same bytes: a hard link where the file system allows it
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(path, tmp)
+    except OSError:
+        shutil.copyfile(path, tmp)
+    tmp.replace(out / "last.pt")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from emiff_core.data.errors import DatasetError
+    try:
+        return run(args)
+    except (ValueError, OSError, DatasetError) as e:  # DatasetError, CheckpointError, ImageError, bad flags: one line
+        print(f"emiff train: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,119 @@
+"""Training: resume continues the same loss curve, 2-process torchrun (gloo) ends with identical weights
+on both ranks, and predict_split writes result files the evaluator reads. Tiny preset at a small image
+size (--set) on a synthetic DAIR-V2X-C-format folder."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from emiff_core.checkpoint import load_checkpoint, save_checkpoint
+from emiff_core.infer import predict_split
+from emiff_core.model.config import resolve
+from emiff_core.train import main as train_main
+from emiff_core.train import state_hash
+from emiff_core.train_loop import make_model, milestones
+
+# small images keep a tiny step well under a second; the config (and so the checkpoint) records them
+SMALL = ["--set", "image_size=[128,72]", "--set", "train_scales=[[120,68],[136,76]]"]
+SMALL_CFG = dict(image_size=(128, 72), train_scales=((120, 68), (136, 76)))
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    from replay.synthetic.cli import main as sample_main
+    root = tmp_path_factory.mktemp("syn") / "dair"
+    assert sample_main([str(root), "--pairs", "6", "--seed", "1", "--image-size", "256x144"]) == 0
+    return root
+
+
+def _args(root, out, *extra):
+    return ["--preset", "tiny", "--data", str(root), "--split", "all", "--limit", "2", "--out", str(out),
+            "--epochs", "2", "--repeat", "1", "--device", "cpu", "--seed", "5", *SMALL, *extra]
+
+
+def _losses(out):
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_milestones_scale_with_epochs():
+    assert milestones(12) == [8, 11] and milestones(24) == [16, 22] and milestones(2) == [1, 2]
+
+
+def test_resume_continues_the_same_loss_curve(data_root, tmp_path):
+    # 2 pairs, 2 epochs -> 4 steps scheduled, LR x0.1 from epoch 1; both runs stop at step 3
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    assert train_main(_args(data_root, straight, "--max-steps", "3")) == 0
+    assert train_main(_args(data_root, split, "--max-steps", "1")) == 0              # stop mid-epoch 0
+    assert train_main(_args(data_root, split, "--resume", "--max-steps", "3")) == 0  # over the epoch boundary
+    a, b = _losses(straight), _losses(split)
+    assert [r["step"] for r in a] == [1, 2, 3] and [r["step"] for r in b] == [1, 2, 3]
+    for ra, rb in zip(a, b):
+        for k in ("loss", "loss_cls", "loss_bbox", "loss_dir", "grad_norm", "lr"):
+            assert ra[k] == pytest.approx(rb[k], rel=1e-5, abs=1e-7), (ra["step"], k)
+    assert a[1]["lr"] == pytest.approx(1e-4) and a[2]["lr"] == pytest.approx(1e-5)  # the epoch-1 milestone
+    assert len({r["loss"] for r in a}) == 3 and any(r["loss_bbox"] > 0 for r in a)  # a real, moving curve
+    _, sa, ea = load_checkpoint(straight / "last.pt")
+    _, sb, eb = load_checkpoint(split / "last.pt")
+    assert ea["step"] == eb["step"] == 3 and (ea["epoch"], ea["batch_in_epoch"]) == (1, 1)
+    assert (straight / "epoch_1.pt").is_file() and not (straight / "epoch_2.pt").exists()
+    for k in sa:
+        torch.testing.assert_close(sa[k], sb[k], rtol=1e-5, atol=1e-6)
+    cfg = json.loads((straight / "config.json").read_text())
+    assert cfg["model"]["image_size"] == [128, 72] and cfg["milestones"] == [1, 2]
+
+
+def test_torchrun_two_ranks_end_with_identical_weights(data_root, tmp_path):
+    out = tmp_path / "ddp"
+    args = ["--preset", "tiny", "--data", str(data_root), "--split", "all", "--limit", "4", "--out", str(out),
+            "--epochs", "1", "--repeat", "1", "--device", "cpu", "--seed", "5", *SMALL, "--debug-rank-state"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                        "-m", "emiff_core.train", *args], env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s0 = json.loads((out / "rank0_state.json").read_text())
+    s1 = json.loads((out / "rank1_state.json").read_text())
+    assert s0["step"] == s1["step"] == 2                                            # 4 pairs / 2 ranks
+    assert s0["sha256"] == s1["sha256"]
+    cfg, state, extra = load_checkpoint(out / "last.pt")
+    model = make_model(cfg)
+    model.load_state_dict(state)
+    assert state_hash(model) == s0["sha256"] and extra["rng"]["world_size"] == 2
+    torch.manual_seed(5)
+    assert state_hash(make_model(cfg)) != s0["sha256"]                              # it did train
+    assert [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines()] == [1, 2]
+
+
+def test_predict_split_writes_results_the_evaluator_reads(data_root, tmp_path):
+    from emiff_core.data import load_pairs
+    from emiff_core.evaluate import Evaluator
+    from emiff_core.geometry.boxes import corners_dair
+    from emiff_core.results import read_results
+    cfg = resolve("tiny", **SMALL_CFG)
+    torch.manual_seed(0)
+    model = make_model(cfg)
+    torch.nn.init.constant_(model.vehicle.head.conv_cls.bias, 2.0)  # every anchor scores > score_thr
+    ck = save_checkpoint(tmp_path / "ck.pt", model, cfg)
+    out = predict_split(ck, data_root, "all", None, tmp_path / "res", "cpu", limit=3)
+    res = read_results(out)
+    pairs = load_pairs(data_root, split="all", limit=3)
+    assert sorted(res) == sorted(p.vehicle_id for p in pairs)
+    # f_T of tiny at 128x72 (padded 128x96): (1, 16/16, 96/8, 128/8) fp32 -> 12*16*4 B per frame
+    for corners, labels, scores, ab in res.values():
+        assert ab == 12 * 16 * 4
+        assert len(scores) > 0 and corners.shape[1:] == (8, 3) and set(labels.tolist()) == {2}
+        assert np.all(np.diff(scores) <= 0) and scores.min() > cfg.score_thr
+    ev = Evaluator("dair")
+    for p in pairs:
+        ev.add_frame(corners_dair(p.gt_boxes), *res[p.vehicle_id], frame_id=p.vehicle_id)
+    table = ev.result()
+    assert table["frames"] == 3 and table["ab_bytes"] == 12 * 16 * 4
+    assert 0.0 <= table["bev"]["0.3"]["overall"] <= 100.0
+    veh = read_results(predict_split(ck, data_root, "all", None, tmp_path / "veh", "cpu", no_infra=True, limit=3))
+    assert [v[3] for v in veh.values()] == [0.0, 0.0, 0.0]
+    assert any(not np.array_equal(veh[k][2], res[k][2]) for k in res)  # the infra feature mattered

@@ -1,0 +1,104 @@
+"""The infrastructure node's work as plain functions (no rclpy): load the half, run it, build the frame.
+
+JPEG bytes -> prepare_image (the same test-time pipeline as offline inference, emiff_core/data/pipeline.py)
+-> InfraHalf (backbone, FPN P2, FC encoder: spec/emiff_model.md §2-§3) -> f_T (1, c, h, w) -> msg_codec feature
+frame with the camera it came from (ARCHITECTURE.md §3 "The feature frame").
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from emiff_core.checkpoint import load_checkpoint
+from emiff_core.data.pipeline import prepare_image
+from emiff_core.model.config import ModelConfig
+from emiff_core.model.detector import WIRES, load_half
+from emiff_core.model.infra_half import InfraHalf
+from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE, FeatureFrame, encode_frame, frame_format
+
+
+class SetupError(ValueError):
+    """A node parameter that cannot work (checkpoint, preset, device, wire); one line, names the parameter."""
+
+
+@dataclass(frozen=True)
+class WireSetting:
+    dtype: str          # fp32 | fp16 | int8
+    quant: str | None   # None | per-tensor | per-channel
+    zstd: bool
+
+    @property
+    def format(self) -> str:
+        return frame_format(self.dtype, self.quant, self.zstd)
+
+
+def parse_wire(wire: str, zstd: bool) -> WireSetting:
+    """'int8-per-channel' -> WireSetting('int8', 'per-channel', zstd)."""
+    if wire not in WIRES:
+        raise SetupError(f"parameter wire {wire!r}: expected one of {', '.join(WIRES)}")
+    dtype, _, quant = wire.partition("-")
+    return WireSetting(dtype, quant or None, bool(zstd))
+
+
+def load_model(checkpoint: str, preset: str, device: str, half_cls=InfraHalf) -> tuple[ModelConfig, torch.nn.Module]:
+    """Checkpoint ('' = the shipped one) -> (cfg, half in eval mode on device). `preset` '' accepts the
+    checkpoint's; otherwise it must match it (one clear error, not a shape mismatch deep in load_state_dict)."""
+    from emiff_core.checkpoint import CheckpointError
+    try:
+        cfg, state, _ = load_checkpoint(checkpoint or None)
+    except CheckpointError as e:
+        raise SetupError(f"parameter checkpoint: {e}") from None
+    if preset and preset != cfg.preset:
+        raise SetupError(f"parameter preset {preset!r} does not match the checkpoint's preset {cfg.preset!r} "
+                         f"({checkpoint or 'shipped default'}); pass preset:={cfg.preset} or another checkpoint")
+    try:
+        dev = torch.device(device)
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            raise SetupError(f"parameter device {device!r}: CUDA is not available on this machine")
+        half = half_cls(cfg)
+        load_half(half, state)
+    except (ValueError, RuntimeError) as e:
+        raise SetupError(f"{half_cls.__name__} from {checkpoint or 'shipped default'}: {e}") from None
+    return cfg, half.to(dev).eval()
+
+
+@dataclass(frozen=True)
+class InfraInput:
+    """One complete infrastructure frame (image + camera_info + pose, equal stamps)."""
+    jpeg: bytes
+    K: np.ndarray               # (3, 3) float64
+    image_wh: tuple[int, int]   # stored size from CameraInfo
+    T_world_cam: np.ndarray     # (4, 4) float64, T_world<-infrastructure_camera
+    stamp_ns: int
+
+
+@dataclass(frozen=True)
+class InfraOutput:
+    frame: bytes
+    payload_bytes: int          # tensor (+ int8 scales) as stored in the frame
+    model_ms: float
+    timings_ms: dict[str, float]
+
+
+@torch.no_grad()
+def run_infra(cfg: ModelConfig, model: torch.nn.Module, inp: InfraInput, seq: int, wire: WireSetting) -> InfraOutput:
+    """One frame through InfraHalf and the codec; timings per stage in ms."""
+    dev = next(model.parameters()).device
+    t0 = time.perf_counter()
+    x, scale, _img_w, pad_hw = prepare_image(inp.jpeg, cfg)           # (1, 3, H_pad, W_pad)
+    t1 = time.perf_counter()
+    f_T = model(x.to(dev))                                              # (1, c, h, w)
+    f_np = f_T.float().cpu().numpy()
+    t2 = time.perf_counter()
+    frame = FeatureFrame(tensor=np.ascontiguousarray(f_np, dtype=np.float32), K=np.asarray(inp.K, np.float64),
+                         image_wh=tuple(int(v) for v in inp.image_wh), scale_wh=tuple(float(s) for s in scale),
+                         pad_hw=tuple(int(v) for v in pad_hw), T_world_cam=np.asarray(inp.T_world_cam, np.float64),
+                         stamp_ns=int(inp.stamp_ns), seq=int(seq) % 2**32)
+    data = encode_frame(frame, wire.dtype, wire.quant, wire.zstd)
+    t3 = time.perf_counter()
+    payload = len(data) - HEADER_SIZE - CRC_SIZE       # int8 scales + tensor as stored (after zstd if on)
+    ms = {"prepare_ms": 1e3 * (t1 - t0), "model_ms": 1e3 * (t2 - t1), "encode_ms": 1e3 * (t3 - t2)}
+    return InfraOutput(data, payload, ms["model_ms"], ms)

@@ -1,0 +1,139 @@
+"""The vehicle node's work as plain functions (no rclpy): decode and check a feature, build both camera
+views, run VehicleHalf (FC decoder, MCA, CCM, voxel fusion, 3D neck, head, NMS: spec/emiff_model.md §3-§7).
+
+Geometry (ARCHITECTURE.md §3), float64 until the ViewBatch: for a point X in vehicle_lidar,
+  E_v = inv(T_world<-vehicle_camera) · T_world<-vehicle_lidar,  E_i = inv(T_world<-infrastructure_camera) · T_world<-vehicle_lidar.
+World translations are thousands of metres; composing in float64 leaves E with tens of metres, which the
+model's float32 views hold well (emiff_core/model/views.py).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from emiff_core.checkpoint import CheckpointError, load_checkpoint
+from emiff_core.data.pipeline import keep_ratio_size, padded_size, prepare_image
+from emiff_core.model.config import ModelConfig
+from emiff_core.model.detections import Detections
+from emiff_core.model.detector import load_half
+from emiff_core.model.vehicle_half import VehicleHalf
+from emiff_core.model.views import ViewBatch
+from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE, Limits, decode_frame
+
+
+class SetupError(ValueError):
+    """A node parameter that cannot work (checkpoint, preset, device); one line, names the parameter."""
+
+
+class FeatureMismatch(ValueError):
+    """A well-formed feature frame that this model cannot use (shape or padding of another preset)."""
+
+
+def load_model(checkpoint: str, preset: str, device: str) -> tuple[ModelConfig, VehicleHalf]:
+    """Checkpoint ('' = shipped) -> (cfg, VehicleHalf in eval mode). preset '' accepts the checkpoint's."""
+    try:
+        cfg, state, _ = load_checkpoint(checkpoint or None)
+    except CheckpointError as e:
+        raise SetupError(f"parameter checkpoint: {e}") from None
+    if preset and preset != cfg.preset:
+        raise SetupError(f"parameter preset {preset!r} does not match the checkpoint's preset {cfg.preset!r} "
+                         f"({checkpoint or 'shipped default'}); pass preset:={cfg.preset} or another checkpoint")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise SetupError(f"parameter device {device!r}: CUDA is not available on this machine")
+    try:
+        half = VehicleHalf(cfg)
+        load_half(half, state)
+    except (ValueError, RuntimeError) as e:
+        raise SetupError(f"VehicleHalf from {checkpoint or 'shipped default'}: {e}") from None
+    return cfg, half.to(dev).eval()
+
+
+def extrinsic(T_world_cam: np.ndarray, T_world_vehicle_lidar: np.ndarray) -> np.ndarray:
+    """(4, 4) float64 vehicle_lidar -> camera: inv(T_world_cam) · T_world_vehicle_lidar."""
+    return np.linalg.inv(np.asarray(T_world_cam, np.float64)) @ np.asarray(T_world_vehicle_lidar, np.float64)
+
+
+@dataclass(frozen=True)
+class InfraFeature:
+    """A decoded, checked feature frame, ready for the vehicle half."""
+    f_T: np.ndarray                 # (1, c, h, w) float32
+    K: np.ndarray                   # (3, 3) float64
+    scale_wh: tuple[float, float]
+    img_w: int                      # resized, unpadded width
+    pad_hw: tuple[int, int]
+    T_world_cam: np.ndarray         # (4, 4) float64
+    stamp_ns: int
+    payload_bytes: int              # scales + tensor as stored (what the link carried besides the header)
+    frame_bytes: int
+
+
+def expected_shape(cfg: ModelConfig, pad_hw: tuple[int, int]) -> tuple[int, int, int]:
+    """f_T (c, h, w) that InfraHalf gives for a padded input pad_hw (§3: c = C/CCR, h = H_pad/4/2^alpha)."""
+    c = cfg.fc_channels if cfg.use_fc else cfg.channels
+    down = 4 * (2 ** cfg.fc_layers if cfg.use_fc else 1)
+    return c, pad_hw[0] // down, pad_hw[1] // down
+
+
+def decode_feature(data: bytes, cfg: ModelConfig, limits: Limits = Limits()) -> InfraFeature:
+    """Frame bytes (untrusted) -> InfraFeature. Raises msg_codec CodecError or FeatureMismatch."""
+    fr = decode_frame(data, limits)
+    t = fr.tensor.reshape((1,) + fr.tensor.shape[-3:])                 # (1, c, h, w)
+    w0, h0 = fr.image_wh
+    if w0 < 1 or h0 < 1:
+        raise FeatureMismatch(f"feature image_wh {fr.image_wh}: expected a positive image size")
+    w, h = keep_ratio_size(w0, h0, tuple(cfg.image_size))
+    pad = padded_size(h, w, cfg.pad_divisor)
+    want = expected_shape(cfg, pad)
+    if tuple(fr.pad_hw) != pad or t.shape[1:] != want:
+        raise FeatureMismatch(f"feature of a {w0}x{h0} image has pad_hw {tuple(fr.pad_hw)} and tensor {t.shape[1:]}; "
+                              f"preset {cfg.preset!r} gives pad_hw {pad} and tensor {want} (same preset on both nodes?)")
+    return InfraFeature(t, fr.K, tuple(fr.scale_wh), w, pad, fr.T_world_cam, int(fr.stamp_ns),
+                        len(data) - HEADER_SIZE - CRC_SIZE, len(data))
+
+
+def view_batch(K: np.ndarray, E: np.ndarray, scale_wh, img_w: int, pad_hw, device) -> ViewBatch:
+    """One camera of one frame as the model's ViewBatch (B = 1, no flip at test time)."""
+    return ViewBatch(K=torch.tensor(np.asarray(K)[None], dtype=torch.float32),              # (1, 3, 3)
+                     E=torch.tensor(np.asarray(E)[None], dtype=torch.float32),              # (1, 4, 4)
+                     scale=torch.tensor([list(scale_wh)], dtype=torch.float32),             # (1, 2)
+                     flip=torch.zeros(1, dtype=torch.bool), img_w=torch.tensor([float(img_w)]),
+                     pad_hw=(int(pad_hw[0]), int(pad_hw[1]))).to(device)
+
+
+@dataclass(frozen=True)
+class VehicleInput:
+    """One complete vehicle frame (image, camera_info, camera pose, vehicle pose; equal stamps)."""
+    jpeg: bytes
+    K: np.ndarray                       # (3, 3) float64
+    T_world_camera: np.ndarray          # (4, 4) float64, T_world<-vehicle_camera
+    T_world_vehicle_lidar: np.ndarray   # (4, 4) float64
+    stamp_ns: int
+
+
+@dataclass(frozen=True)
+class VehicleOutput:
+    detections: Detections
+    model_ms: float
+    timings_ms: dict[str, float]
+
+
+@torch.no_grad()
+def run_vehicle(cfg: ModelConfig, model: VehicleHalf, inp: VehicleInput, feature: InfraFeature | None) -> VehicleOutput:
+    """Detections in vehicle_lidar for one frame; feature None = vehicle-only (VehicleHalf's fallback)."""
+    dev = next(model.parameters()).device
+    t0 = time.perf_counter()
+    x, scale, img_w, pad_hw = prepare_image(inp.jpeg, cfg)                              # (1, 3, H_pad, W_pad)
+    view_v = view_batch(inp.K, extrinsic(inp.T_world_camera, inp.T_world_vehicle_lidar), scale, img_w, pad_hw, dev)
+    f_T, view_i = None, None
+    if feature is not None and cfg.use_infra:
+        f_T = torch.from_numpy(feature.f_T).to(dev)                                      # (1, c, h, w)
+        E_i = extrinsic(feature.T_world_cam, inp.T_world_vehicle_lidar)
+        view_i = view_batch(feature.K, E_i, feature.scale_wh, feature.img_w, feature.pad_hw, dev)
+    t1 = time.perf_counter()
+    dets = model.predict(x.to(dev), view_v, f_T, view_i)[0]
+    t2 = time.perf_counter()
+    return VehicleOutput(dets, 1e3 * (t2 - t1), {"prepare_ms": 1e3 * (t1 - t0), "model_ms": 1e3 * (t2 - t1)})

@@ -12,6 +12,7 @@ zero, so a flipped frame gets fx' = -sw*fx and cx' = -sw*cx (not W - cx). Replic
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .views import ViewBatch
@@ -48,6 +49,13 @@ class CCM(nn.Module):
         B, C, H, W = feats[0].shape
         x = torch.stack(feats, dim=1).reshape(B * n, C, H, W)                       # (B*n, C, H, W), veh, inf per frame
         v = torch.stack([camera_vector(vb).to(x.dtype) for vb in views], dim=1)    # (B, n, 16)
-        m = self.se(self.mlp(self.bn_cam(v.reshape(B * n, 16))))                   # (B*n, mid)
+        v = v.reshape(B * n, 16)
+        if self.training and B * n == 1:
+            # one camera vector (a vehicle-only frame at batch 1) has no batch statistics: use the running ones
+            bn = self.bn_cam
+            v = F.batch_norm(v, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
+        else:
+            v = self.bn_cam(v)
+        m = self.se(self.mlp(v))                                                    # (B*n, mid)
         y = self.out(self.feat(x) * m[:, :, None, None])                           # (B*n, C_out, H, W)
         return list(y.view(B, n, -1, H, W).unbind(dim=1))

@@ -14,7 +14,8 @@ from torch import Tensor, nn
 
 
 def _cbr(c_in: int, c_out: int, stride: int = 1, eps: float = 1e-5, momentum: float = 0.1) -> list[nn.Module]:
-    return [nn.Conv2d(c_in, c_out, 3, stride, 1), nn.BatchNorm2d(c_out, eps=eps, momentum=momentum), nn.ReLU(inplace=True)]
+    return [nn.Conv2d(c_in, c_out, 3, stride, 1), nn.BatchNorm2d(c_out, eps=eps, momentum=momentum),
+            nn.ReLU(inplace=True)]
 
 
 class FCEncoder(nn.Module):

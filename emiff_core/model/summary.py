@@ -29,7 +29,8 @@ from .views import ViewBatch
 STORED_WH = (1920, 1080)   # DAIR-V2X-C image size; image_size is the keep-ratio resize target (§1)
 
 
-def input_geometry(cfg: ModelConfig, stored_wh: tuple[int, int] = STORED_WH) -> tuple[float, tuple[int, int], tuple[int, int]]:
+def input_geometry(cfg: ModelConfig, stored_wh: tuple[int, int] = STORED_WH
+                   ) -> tuple[float, tuple[int, int], tuple[int, int]]:
     """-> (scale, resized (w, h), padded (H_pad, W_pad)) for a stored image of stored_wh (§1 test resize)."""
     W, H = cfg.image_size
     s = min(W / stored_wh[0], H / stored_wh[1])

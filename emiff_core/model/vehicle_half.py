@@ -70,7 +70,10 @@ class VehicleHalf(nn.Module):
 
     def _valid(self, infra_valid: Tensor | None, B: int, device: torch.device) -> Tensor:
         """(B,) bool: frames whose infra view is used; infra_dropout applies in training only."""
-        valid = torch.ones(B, dtype=torch.bool, device=device) if infra_valid is None else infra_valid.to(device, torch.bool)
+        if infra_valid is None:
+            valid = torch.ones(B, dtype=torch.bool, device=device)
+        else:
+            valid = infra_valid.to(device, torch.bool)
         if valid.shape != (B,):
             raise ValueError(f"infra_valid: expected shape ({B},), got {tuple(valid.shape)}")
         if self.training and self.cfg.infra_dropout > 0 and self.cfg.use_vehicle:

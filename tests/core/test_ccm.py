@@ -59,3 +59,15 @@ def test_ccm_mask_depends_on_the_camera():
     v2.E[:, :3, 3] += 50.0                   # move the cameras: the channel mask must change
     b = ccm([f], [v2])[0]
     assert not torch.allclose(a, b)
+
+
+def test_single_camera_vector_in_training_uses_running_stats():
+    torch.manual_seed(2)
+    ccm = CCM(8, 8).train()
+    ccm.bn_cam.running_mean.uniform_(-1, 1)
+    f = torch.randn(1, 8, 4, 4)
+    v = _views()[0:1]
+    out = ccm([f], [v])[0]                     # BatchNorm1d alone would refuse one vector in training
+    m = ccm.se(ccm.mlp(ccm.bn_cam.eval()(camera_vector(v))))
+    ccm.bn_cam.train()
+    torch.testing.assert_close(out, ccm.out(ccm.feat(f) * m[:, :, None, None]))

@@ -1,0 +1,130 @@
+"""Model bench: forward time and peak memory per module at the lite and tiny presets on this CPU, and the
+paper preset's MACs per module (meta device, nothing computed). Prints markdown tables.
+
+    .venv/bin/python bench/bench_model.py [--presets lite tiny] [--threads 2] [--repeats 5]
+
+Each top-level module of the two halves runs on its own, with the inputs it received in a full forward
+of a batch-1 frame (eval mode, no grad): one warm-up call, then the median of --repeats calls. Peak memory
+is the most CPU tensor memory allocated above the module's inputs while it runs (torch profiler memory
+timeline). `vehicle.fuse` is point sampling of both sides plus the fusion (§6), not a module of its own.
+A batch-2 training step (forward, loss, backward) and a batch-1 `predict` (with NMS) are timed at the end.
+Timings on a shared machine vary; run it alone for numbers to quote.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+from emiff_core.model.config import resolve
+from emiff_core.model.detector import EmiffDetector
+from emiff_core.model.summary import example_batch, summarize
+
+
+def median_s(fn, repeats: int) -> float:
+    fn()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def peak_mib(fn) -> float:
+    """Peak CPU tensor memory (MiB) allocated while fn runs, from the profiler's memory timeline."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")      # export_memory_timeline is deprecated but still works on CPU
+        with profile(activities=[ProfilerActivity.CPU], profile_memory=True, record_shapes=True, with_stack=True) as p:
+            fn()
+        with tempfile.TemporaryDirectory() as d:
+            p.export_memory_timeline(str(Path(d) / "m.json"), device="cpu")
+            _, sizes = json.loads((Path(d) / "m.json").read_text())
+    return max((sum(s) for s in sizes), default=0) / 2 ** 20
+
+
+def capture(model: EmiffDetector, batch) -> dict:
+    """(args, kwargs) each top-level module got in one forward."""
+    got, hooks = {}, []
+    for half in ("infra", "vehicle"):
+        for name, m in getattr(model, half).named_children():
+            hooks.append(m.register_forward_pre_hook(
+                lambda mod, a, k, n=f"{half}.{name}": got.__setitem__(n, (a, k)), with_kwargs=True))
+    with torch.no_grad():
+        model(batch)
+    for h in hooks:
+        h.remove()
+    return got
+
+
+def bench_preset(preset: str, repeats: int) -> list[str]:
+    cfg = resolve(preset)
+    torch.manual_seed(0)
+    model = EmiffDetector(cfg).eval()
+    batch = example_batch(cfg, 1)
+    inputs = capture(model, batch)
+    mods = dict((f"{h}.{n}", m) for h in ("infra", "vehicle") for n, m in getattr(model, h).named_children())
+    veh = model.vehicle
+    with torch.no_grad():
+        f_v, f_i = veh.features(batch.veh_img, batch.veh, model.infra(batch.inf_img), batch.inf)
+    calls = {n: (lambda m=mods[n], a=a, k=k: m(*a, **k)) for n, (a, k) in inputs.items()}
+    calls["vehicle.fuse"] = lambda: veh.fuse(f_v, batch.veh, f_i, batch.inf, None)
+    tail = ["vehicle.fuse", "vehicle.neck3d", "vehicle.head"]
+    order = [n for n in inputs if n not in tail] + tail
+    lines = [f"### {preset}: image {cfg.image_size[0]}x{cfg.image_size[1]}, grid {cfg.n_voxels}, "
+             f"{torch.get_num_threads()} threads, batch 1, eval", "",
+             "| module | median ms | peak MiB |", "|---|---:|---:|"]
+    with torch.no_grad():
+        for n in dict.fromkeys(order):
+            if n in calls:
+                lines.append(f"| {n} | {median_s(calls[n], repeats) * 1e3:.1f} | {peak_mib(calls[n]):.1f} |")
+        full = median_s(lambda: model(batch), repeats)
+        pred = median_s(lambda: model.predict(model(batch)), repeats)
+        full_peak = peak_mib(lambda: model(batch))
+    lines.append(f"| **whole forward** | {full * 1e3:.1f} | {full_peak:.1f} |")
+    lines.append(f"| forward + predict (NMS) | {pred * 1e3:.1f} | |")
+    b2 = example_batch(cfg, 2, seed=1)
+    gt = [torch.tensor([[20.0, 0.0, -0.9, 3.9, 1.6, 1.56, 0.0]])] * 2
+    model.train()
+
+    def step():
+        model.zero_grad(set_to_none=True)
+        sum(model.loss(model(b2), gt).values()).backward()
+
+    lines.append(f"| training step, batch 2 (fwd+loss+bwd) | {median_s(step, max(1, repeats // 2)) * 1e3:.1f} | |")
+    return lines + [""]
+
+
+def paper_macs() -> list[str]:
+    s = summarize(resolve("paper"))
+    lines = ["### paper preset MACs per module (meta device, 960x544, batch 1)", "",
+             "| module | output shape | params | GMACs |", "|---|---|---:|---:|"]
+    lines += [f"| {r['module']} | {r['shape']} | {r['params']:,} | {r['macs'] / 1e9:.2f} |" for r in s["modules"]]
+    lines += [f"| **total** | | {s['params_total']:,} | {s['macs_total'] / 1e9:.2f} |",
+              f"| 2D part | | {s['params_2d']:,} | {s['macs_2d'] / 1e9:.2f} |", "",
+              "conv/linear/deform/BN counted; grid_sample (DCN taps, voxel sampling), pooling, upsampling not.", ""]
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--presets", nargs="+", default=["lite", "tiny"])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=5)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    for preset in args.presets:
+        print("\n".join(bench_preset(preset, args.repeats)), flush=True)
+    print("\n".join(paper_macs()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -31,7 +31,9 @@ from replay.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_SUB
 
 NAME = "emiff_vehicle_node"
 FRAME_ID = "vehicle_lidar"
-TIMER_S = 0.005    # pairing deadline check while a frame waits (the timer is cancelled otherwise)
+# Pairing deadline check. Always on: cancelling a timer from a callback races with the multi-threaded
+# executor's wait ("timer is canceled" RCLError); an idle tick costs microseconds.
+TIMER_S = 0.01
 PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "max_age_ms": 200.0, "wait_ms": 300.0, "threads": 0,
           "sync_queue": 10, "image_topic": "/vehicle/camera/image/compressed",
           "camera_info_topic": "/vehicle/camera/camera_info", "camera_pose_topic": "/vehicle/camera/pose",
@@ -56,7 +58,7 @@ class VehicleNode(Node):
         self.det_pub = self.create_publisher(MarkerArray, p["detections_topic"], DETECTIONS)
         self.diag = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], DIAGNOSTICS)
         self.kick = self.create_guard_condition(self.on_compute, compute)
-        self.timer = self.create_timer(TIMER_S, self.release, io, autostart=False)
+        self.create_timer(TIMER_S, self.release, io)
         self.create_subscription(CompressedImage, p["feature_topic"], self.on_feature, FEATURE, callback_group=io)
         for key, cls, topic in (("info", CameraInfo, p["camera_info_topic"]), ("cam_pose", PoseStamped, p["camera_pose_topic"]),
                                 ("pose", PoseStamped, p["pose_topic"]), ("image", CompressedImage, p["image_topic"])):
@@ -91,14 +93,11 @@ class VehicleNode(Node):
         self.io_s += time.perf_counter() - t0
 
     def release(self) -> None:
-        """Move decided frames to the compute queue; keep the timer on only while a frame waits."""
-        self.jobs.extend(self.pairing.ready(time.monotonic_ns()))
-        if self.jobs:
-            self.kick.trigger()
+        """Move decided frames to the compute queue (io group: from the inputs and the timer)."""
         if self.pairing.waiting():
-            self.timer.reset()
-        else:
-            self.timer.cancel()
+            self.jobs.extend(self.pairing.ready(time.monotonic_ns()))
+            if self.jobs:
+                self.kick.trigger()
 
     def on_compute(self) -> None:
         while self.jobs:

@@ -1,0 +1,226 @@
+"""`emiff demo`: the whole system once, as separate processes, then a summary.
+
+    emiff demo                                   synthetic pairs (cached), the shipped lite checkpoint, CPU
+    emiff demo --data DAIR_ROOT --checkpoint CK --preset paper --device cuda      the same on real data
+
+Steps: data (with no --data: `emiff sample` into a cache folder, reused; seed DEMO_SEED, not the shipped
+checkpoint's training seed; the val split scenes) -> `emiff convert` of the first --frames pairs -> four
+processes through launch.py: infrastructure node, vehicle node, `emiff record` (inputs, features,
+detections, diagnostics, GT), `emiff replay --lock-step /vehicle/emiff/detections` -> when the replay ends,
+everything stops cleanly (Ctrl-C too) -> OUT/demo.mcap (one file; opens in Foxglove) -> result JSONs
+(replay/record_results.py) scored with the DAIR-V2X protocol -> BEV and camera pictures -> summary
+(--json: the last line is one JSON object).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+DEMO_SEED = 2027                 # the shipped checkpoint trains on other seeds (emiff_core/checkpoints/MAKING.md)
+DEMO_PAIRS, DEMO_FRAMES_PER_SCENE = 60, 10    # 6 scenes: the val split gets one (replay/synthetic/layout.py)
+CACHE = Path(os.environ.get("EMIFF_CACHE", Path.home() / ".cache" / "emiff"))
+DETECTIONS, FEATURE, DIAGNOSTICS = "/vehicle/emiff/detections", "/infrastructure/emiff/feature", "/diagnostics"
+REPLAY_RATE = 1000.0             # lock-step paces the replay; gaps between scenes/batches are not waited out
+WAIT_MS = 60_000.0               # lock-step: every frame waits for its own feature (online == offline)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="emiff demo", description=__doc__.split("\n")[0])
+    p.add_argument("--data", type=Path, default=None, help="DAIR-V2X-C root (default: cached synthetic pairs)")
+    p.add_argument("--split", default=None, help="split to replay (default: val)")
+    p.add_argument("--checkpoint", default="", help="default: the shipped lite checkpoint")
+    p.add_argument("--preset", default="", help="must match the checkpoint's (default: the checkpoint's)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    p.add_argument("--wire", default="fp32", help="fp32 (paper), fp16, int8-per-tensor, int8-per-channel")
+    p.add_argument("--out", type=Path, default=Path("emiff_demo"), help="output folder (default ./emiff_demo)")
+    p.add_argument("--frames", type=int, default=10, help="vehicle frames to replay, 0 = the whole split (default 10)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object on the last line")
+    return p
+
+
+class DemoError(Exception):
+    """A step that failed; one line saying which and where its log is."""
+
+
+def ensure_data(data: Path | None) -> Path:
+    """The DAIR-V2X-C root: given, or the synthetic demo set in the cache (generated once)."""
+    if data is not None:
+        return data
+    root = CACHE / f"demo_synthetic_seed{DEMO_SEED}"
+    if not (root / "cooperative" / "data_info.json").is_file():
+        from replay.synthetic.cli import generate
+        print(f"emiff demo: generating {DEMO_PAIRS} synthetic pairs (seed {DEMO_SEED}) into {root} (once)", file=sys.stderr)
+        root.parent.mkdir(parents=True, exist_ok=True)
+        generate(root, DEMO_PAIRS, DEMO_SEED, frames_per_scene=DEMO_FRAMES_PER_SCENE, workers=min(os.cpu_count() or 1, 2))
+    return root
+
+
+def check_checkpoint(checkpoint: str, preset: str):
+    """Fail before starting any process: the checkpoint loads and its preset is the one asked for."""
+    from emiff_core.checkpoint import CheckpointError, load_checkpoint
+    try:
+        cfg, _, _ = load_checkpoint(checkpoint or None)
+    except CheckpointError as e:
+        raise DemoError(f"--checkpoint: {e}") from None
+    if preset and preset != cfg.preset:
+        raise DemoError(f"--preset {preset!r} does not match the checkpoint's preset {cfg.preset!r}")
+    return cfg
+
+
+def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) -> list:
+    from emiff_cli.launch import Proc
+    from msg_codec.ros_env import ros_env
+    from replay.convert import GT_BOXES, TOPIC_TYPES
+    py, env = sys.executable, ros_env()
+    node = ["-p", f"device:={a.device}"]        # empty strings are not passed: `-p x:=` parses as no value
+    node += [arg for k in ("checkpoint", "preset") if getattr(a, k) for arg in ("-p", f"{k}:={getattr(a, k)}")]
+    inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
+    record = [FEATURE, DETECTIONS, DIAGNOSTICS, *inputs, GT_BOXES]   # GT last: only the recorder reads it, so the
+    # replay's wait for a reader on every topic also waits until the recorder has subscribed to everything
+    return [
+        Proc("infra", [py, "-m", "emiff_infra_node", "--ros-args", *node, "-p", f"wire:={a.wire}"], env, logs / "infra.log"),
+        Proc("vehicle", [py, "-m", "emiff_vehicle_node", "--ros-args", *node, "-p", f"wait_ms:={WAIT_MS}"], env,
+             logs / "vehicle.log"),
+        Proc("record", [py, "-m", "emiff_cli", "record", *record, "-o", str(rec_path), "--discover-timeout", "300"],
+             env, logs / "record.log"),
+        Proc("replay", [py, "-m", "emiff_cli", "replay", str(input_mcap), "--lock-step", DETECTIONS, "--rate",
+                        str(REPLAY_RATE), "--wait-subscribers", "300", "--lock-timeout", "120", "--limit", str(n_frames)],
+             env, logs / "replay.log"),
+    ]
+
+
+def finalize_recording(rec_path: Path, input_mcap: Path, out_mcap: Path, args_meta: dict[str, str]) -> None:
+    """OUT/demo.mcap = the recording (exact CDR lengths) + the pair ids, so `emiff eval --mcap` can score it."""
+    from replay.convert import METADATA_PAIRS
+    from replay.mcap_io import McapWriter, exact_cdr, iter_raw, msg_class, read_metadata
+    classes: dict[str, type] = {}
+    with McapWriter(out_mcap, library="emiff demo") as w:
+        for m in iter_raw(rec_path):
+            cls = classes.setdefault(m.type_name, msg_class(m.type_name))
+            w.write(m.topic, m.type_name, exact_cdr(m.data, cls), m.log_time_ns, m.publish_time_ns)
+        w.add_metadata(METADATA_PAIRS, read_metadata(input_mcap)[METADATA_PAIRS])
+        w.add_metadata("emiff.demo", args_meta)
+    rec_path.unlink()
+
+
+def _pct(values: list[float]) -> dict[str, float]:
+    v = np.asarray(values, dtype=np.float64)
+    return {"p50": round(float(np.percentile(v, 50)), 2), "p95": round(float(np.percentile(v, 95)), 2)} if v.size else {}
+
+
+def summarize(mcap: Path, pairs, results_dir: Path) -> tuple[dict, object]:
+    """The summary numbers of a finalized demo recording (AP via record_results + the evaluator)."""
+    from emiff_cli.eval_cmd import score
+    from emiff_core.results import read_results
+    from replay.record_results import mcap_to_results, read_recording
+    rec = read_recording(mcap)
+    vd = [f.diag or {} for f in rec.frames]
+    fused = sum(d.get("fused") == "1" for d in vd)
+    lat = {f"vehicle.{k}": _pct([float(d[k]) for d in vd if k in d]) for k in ("prepare_ms", "model_ms", "frame_ms", "waited_ms")}
+    lat.update({f"infra.{k}": _pct([float(d[k]) for d in rec.infra_diag if k in d])
+                for k in ("prepare_ms", "model_ms", "encode_ms", "frame_ms")})
+    feats = list(rec.features.values())
+    res, _, _, _ = score(pairs, read_results(mcap_to_results(mcap, results_dir)), "dair")
+    return {"frames": len(rec.frames), "fused": fused, "vehicle_only": len(rec.frames) - fused,
+            "feature_payload_bytes": float(np.mean([f[0] for f in feats])) if feats else 0.0,
+            "feature_message_bytes": float(np.mean([f[1] for f in feats])) if feats else 0.0,
+            "boxes_per_frame": float(np.mean([len(f.boxes) for f in rec.frames])) if rec.frames else 0.0,
+            "ap_3d_0.5": res["3d"]["0.5"]["overall"], "ap_bev_0.5": res["bev"]["0.5"]["overall"],
+            "ap_bev_0.5_50-100": res["bev"]["0.5"]["50-100"], "latency_ms": lat, "mcap": str(mcap)}, rec
+
+
+def draw_frames(rec, pairs, cfg, out: Path) -> Path:
+    """OUT/pictures/{vehicle_id}_bev.png and {vehicle_id}_cameras.png per recorded frame."""
+    import cv2
+    from emiff_cli.draw import bev_image, camera_strip
+    by_id = {p.vehicle_id: p for p in pairs}
+    pic = out / "pictures"
+    pic.mkdir(parents=True, exist_ok=True)
+    for fr in rec.frames:
+        p = by_id.get(fr.vehicle_id)
+        if p is None:
+            continue
+        cv2.imwrite(str(pic / f"{fr.vehicle_id}_bev.png"),
+                    bev_image(p.gt_boxes, fr.boxes, fr.scores, cfg.point_cloud_range, title=fr.vehicle_id))
+        views = [("vehicle", cv2.imread(str(p.vehicle_image)), p.vehicle_cam.K, p.E_v),
+                 ("infrastructure", cv2.imread(str(p.infra_image)), p.infra_cam.K, p.E_i)]
+        cv2.imwrite(str(pic / f"{fr.vehicle_id}_cameras.png"), camera_strip(views, p.gt_boxes, fr.boxes))
+    return pic
+
+
+def print_summary(s: dict) -> None:
+    print(f"frames {s['frames']}: fused {s['fused']}, vehicle-only {s['vehicle_only']}; "
+          f"{s['boxes_per_frame']:.1f} boxes per frame")
+    print(f"feature: {s['feature_payload_bytes']:.0f} B tensor payload, {s['feature_message_bytes']:.0f} B per "
+          f"serialized message")
+    print(f"AP_3D@0.5 {s['ap_3d_0.5']:.2f}  AP_BEV@0.5 {s['ap_bev_0.5']:.2f}  (DAIR-V2X protocol, overall)")
+    print("latency ms (p50 / p95):")
+    for k, v in s["latency_ms"].items():
+        if v:
+            print(f"  {k:<22} {v['p50']:>9.1f} {v['p95']:>9.1f}")
+    print(f"recording: {s['mcap']}\npictures:  {s['pictures']}")
+
+
+def run(a) -> dict:
+    from emiff_cli.launch import Launcher, exit_status
+    from emiff_core.data import load_pairs
+    from replay.convert import convert
+    out = a.out.resolve()
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    root = ensure_data(a.data)
+    split = a.split or "val"
+    limit = a.frames or None
+    cfg = check_checkpoint(a.checkpoint, a.preset)
+    pairs = load_pairs(root, split=split, limit=limit)
+    if not pairs:
+        raise DemoError(f"split {split!r} of {root} has no frames")
+    input_mcap, rec_path, mcap = out / "input.mcap", out / "recording.partial.mcap", out / "demo.mcap"
+    convert(root, input_mcap, split=split, limit=limit, progress=False)
+    t0 = time.monotonic()
+    launcher = Launcher(processes(a, input_mcap, rec_path, logs, len(pairs)),
+                        on_event=lambda line: print(f"emiff demo: {line}", file=sys.stderr))
+    codes = launcher.run()
+    if launcher.stop.is_set():
+        raise KeyboardInterrupt
+    if exit_status(codes) or not rec_path.is_file():
+        raise DemoError(f"a process failed (exit codes {codes}); see the logs in {logs}")
+    finalize_recording(rec_path, input_mcap, mcap, {"data": str(root), "split": split, "frames": str(len(pairs)),
+                                                    "checkpoint": a.checkpoint, "wire": a.wire, "device": a.device})
+    summary, rec = summarize(mcap, pairs, out / "results")
+    summary.update(pictures=str(draw_frames(rec, pairs, cfg, out)), wall_s=round(time.monotonic() - t0, 1),
+                   preset=cfg.preset, wire=a.wire, split=split, exit_codes=codes)
+    if summary["frames"] != len(pairs):
+        raise DemoError(f"{summary['frames']} detections recorded for {len(pairs)} frames; see the logs in {logs}")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
+    if a.frames < 0:
+        print(f"emiff demo: --frames {a.frames}: expected >= 0", file=sys.stderr)
+        return 2
+    from emiff_core.data import DatasetError
+    from replay.mcap_io import McapIOError
+    try:
+        summary = run(a)
+    except KeyboardInterrupt:
+        print("emiff demo: interrupted; every process was stopped", file=sys.stderr)
+        return 130
+    except (DemoError, DatasetError, McapIOError, ValueError, OSError) as e:
+        print(f"emiff demo: {e}", file=sys.stderr)
+        return 1
+    print_summary(summary)
+    if a.json:
+        print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -116,13 +116,13 @@ class ModelConfig:
 PRESETS: dict[str, dict] = {
     "paper": {},
     # Same architecture, smaller (sized with `emiff model --preset lite`, counted MACs per frame): R18 and C=32
-    # (the FC still sends c=1 channel, CCR 32); images at 1/5 of DAIR's 1920x1080 (384x216, padded 384x224),
+    # (the FC still sends c=1 channel, CCR 32); images at 1/6 of DAIR's 1920x1080 (320x180, padded 320x192),
     # train scales +-5% as in the paper's 'range' (§1); a 62x72x4 grid (1.49 x 1.10 x 0.96 m cells over the
-    # paper's range; z 4 -> 2 -> 1, so the neck's last conv has kz=1) and a 32-channel BEV. About 9.4 GMACs a
-    # frame (2D 7.8 G, 3D neck 1.6 G): inference well under 1 s and a batch-2 training step of a couple of
-    # seconds on 2 CPU cores, i.e. thousands of steps in an hour. The old 124x144x8 grid cost 25 G in the
-    # 3D neck alone.
-    "lite": dict(depth=18, channels=32, image_size=(384, 216), train_scales=((365, 205), (403, 227)),
+    # paper's range; z 4 -> 2 -> 1, so the neck's last conv has kz=1) and a 32-channel BEV. About 7.2 GMACs a
+    # frame (2D 5.6 G, 3D neck 1.6 G), so a batch-2 training step (forward + backward, ~6x that) stays near a
+    # second or two on 2 idle CPU cores (thousands of steps an hour) and inference well under 1 s. The old
+    # 480x270 / 124x144x8 setting cost 37.6 G a frame, 25 G of it in the 3D neck.
+    "lite": dict(depth=18, channels=32, image_size=(320, 180), train_scales=((304, 171), (336, 189)),
                  n_voxels=(62, 72, 4), neck_channels=32, ccm_mid_channels=32, ccr=32),
     # Seconds per step: tests and CI. About 2 GMACs a frame. Its 3 m cells are too coarse for most cars to
     # get a positive anchor; tests that need positives place the box on an anchor.

@@ -1,0 +1,147 @@
+"""Test harness for the node tests: the test's own ROS participant (`Bus`) and node processes.
+
+The Bus runs in the pytest process on the test's domain (its own rclpy Context, no signal handlers):
+it publishes a pair's replay messages as the raw CDR bytes of the MCAP (as `emiff replay` does), can
+publish arbitrary feature messages, and collects detections, diagnostics and features with receive times.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+from emiff_cli.launch import wait_for_line
+
+REPO = Path(__file__).resolve().parents[2]
+DETECTIONS, FEATURE, DIAGNOSTICS = "/vehicle/emiff/detections", "/infrastructure/emiff/feature", "/diagnostics"
+
+
+@dataclass
+class Received:
+    recv_ns: int
+    stamp_ns: int
+    msg: object
+
+
+def pairs_of(mcap: Path) -> list[list]:
+    """The converter's messages grouped per pair (MCAP sequence = pair index), file order."""
+    from replay.mcap_io import iter_raw
+    groups = defaultdict(list)
+    for m in iter_raw(mcap):
+        groups[m.sequence].append(m)
+    return [groups[k] for k in sorted(groups)]
+
+
+class Bus:
+    def __init__(self, env: dict[str, str], mcap: Path | None = None):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+        from diagnostic_msgs.msg import DiagnosticArray
+        from sensor_msgs.msg import CompressedImage
+        from visualization_msgs.msg import MarkerArray
+        from replay.convert import TOPIC_TYPES
+        from replay.mcap_io import msg_class
+        from replay.qos import DETECTIONS as DET_QOS, DIAGNOSTICS as DIAG_QOS, FEATURE as FEAT_QOS, REPLAY_PUB
+        for key in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE"):
+            os.environ[key] = env[key]  # read by rcl / Fast DDS when the participant is made
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=int(env["ROS_DOMAIN_ID"]), signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("test_bus", context=self.ctx)
+        self.pubs = {t: self.node.create_publisher(msg_class(ty), t, REPLAY_PUB) for t, ty in TOPIC_TYPES.items()}
+        self.feature_pub = self.node.create_publisher(CompressedImage, FEATURE, FEAT_QOS)
+        self.cond = threading.Condition()
+        self.got: dict[str, list[Received]] = defaultdict(list)
+        for topic, cls, qos in ((DETECTIONS, MarkerArray, DET_QOS), (DIAGNOSTICS, DiagnosticArray, DIAG_QOS),
+                                (FEATURE, CompressedImage, FEAT_QOS)):
+            self.node.create_subscription(cls, topic, lambda msg, topic=topic: self._on(topic, msg), qos)
+        self.pairs = pairs_of(mcap) if mcap is not None else []
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def _on(self, topic: str, msg) -> None:
+        from replay.mcap_io import message_stamp_ns
+        with self.cond:
+            self.got[topic].append(Received(time.time_ns(), message_stamp_ns(msg), msg))
+            self.cond.notify_all()
+
+    def publish_pair(self, k: int, sides=("infrastructure", "vehicle")) -> int:
+        """Publish pair k's messages of the given sides, infrastructure first; returns the vehicle stamp."""
+        msgs = self.pairs[k]
+        for side in sides:
+            for m in msgs:
+                if m.topic.startswith(f"/{side}/"):
+                    self.pubs[m.topic].publish(m.data)
+        return next(m.log_time_ns for m in msgs if m.topic.startswith("/vehicle/camera/image"))
+
+    def infra_stamp(self, k: int) -> int:
+        return next(m.log_time_ns for m in self.pairs[k] if m.topic.startswith("/infrastructure/camera/image"))
+
+    def wait_for(self, pred, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self.cond:
+            while not pred():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.cond.wait(min(left, 0.1))
+        return True
+
+    def wait_count(self, topic: str, n: int, timeout_s: float = 60.0, name: str | None = None) -> list[Received]:
+        """Until `n` messages on topic (diagnostics: of status `name`); returns them all."""
+        def sel():
+            items = self.got[topic]
+            return [r for r in items if name is None or any(s.name == name for s in r.msg.status)]
+        assert self.wait_for(lambda: len(sel()) >= n, timeout_s), f"{topic}: {len(sel())} of {n} messages"
+        return sel()
+
+    def wait_matched(self, topics: list[str], timeout_s: float = 60.0) -> None:
+        """Until each of our publishers on `topics` has a matched reader."""
+        pubs = [self.feature_pub if t == FEATURE else self.pubs[t] for t in topics]
+        deadline = time.monotonic() + timeout_s
+        while any(p.get_subscription_count() == 0 for p in pubs):
+            assert time.monotonic() < deadline, f"no reader on {[p.topic_name for p in pubs if not p.get_subscription_count()]}"
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.ctx.try_shutdown()
+
+
+def vehicle_diag(r: Received) -> dict[str, str]:
+    from msg_codec.diagnostics import diagnostic_values
+    return diagnostic_values(r.msg, "emiff_vehicle_node")
+
+
+def start_node(kind: str, env: dict[str, str], log: Path, params: dict) -> subprocess.Popen:
+    """`python -m emiff_{kind}_node --ros-args -p k:=v ...`, stdout+stderr to `log`, its own session."""
+    args = [a for k, v in params.items() for a in ("-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}")]
+    with open(log, "ab") as out:
+        return subprocess.Popen([sys.executable, "-m", f"emiff_{kind}_node", "--ros-args", *args], env=env,
+                                cwd=REPO, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def wait_ready(proc: subprocess.Popen, log: Path, timeout_s: float = 120.0) -> None:
+    ok = wait_for_line(log, "ready:", timeout_s, alive=lambda: proc.poll() is None)
+    assert ok, f"node did not start (rc {proc.poll()}):\n{log.read_text(errors='replace')[-3000:]}"
+
+
+def stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
+    """SIGINT (a clean Ctrl-C) and the exit code."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise AssertionError(f"pid {proc.pid} ignored SIGINT for {timeout_s} s")

@@ -1,0 +1,65 @@
+"""The infrastructure node killed mid-stream: the vehicle node goes on vehicle-only after wait_ms
+(diagnostics say so, one detections message per frame still), and fuses again when a new infrastructure
+node comes up. The test publishes the pairs itself (Bus), one frame at a time."""
+from __future__ import annotations
+
+import signal
+
+import pytest
+
+from tests.nodes.conftest import FRAMES_PER_SCENE
+from tests.nodes.harness import DETECTIONS, DIAGNOSTICS, FEATURE, Bus, start_node, stop, vehicle_diag, wait_ready
+
+pytestmark = pytest.mark.ros
+WAIT_MS = 1500.0
+
+
+def frame(bus: Bus, k: int, n_before: int) -> dict[str, str]:
+    """Publish pair k, wait for its detections and the vehicle node's diagnostics; returns those."""
+    stamp = bus.publish_pair(k)
+    dets = bus.wait_count(DETECTIONS, n_before + 1, timeout_s=120)
+    assert len(dets) == n_before + 1 and dets[-1].stamp_ns == stamp
+    diags = bus.wait_count(DIAGNOSTICS, n_before + 1, timeout_s=30, name="emiff_vehicle_node")
+    assert diags[-1].stamp_ns == stamp
+    return vehicle_diag(diags[-1])
+
+
+def test_infra_killed_then_restarted(ros_domain, tiny_set, tmp_path):
+    ck = str(tiny_set.checkpoint)
+    bus = Bus(ros_domain, tiny_set.mcap)
+    vehicle = start_node("vehicle", ros_domain, tmp_path / "vehicle.log",
+                         {"checkpoint": ck, "wait_ms": WAIT_MS, "max_age_ms": 200.0})
+    infra = start_node("infra", ros_domain, tmp_path / "infra1.log", {"checkpoint": ck})
+    try:
+        wait_ready(vehicle, tmp_path / "vehicle.log")
+        wait_ready(infra, tmp_path / "infra1.log")
+        bus.wait_matched(["/vehicle/camera/image/compressed", "/infrastructure/camera/image/compressed"])
+        n = 0
+        for k in (0, 1):                                     # scene 0: fused with the pair's own feature
+            d = frame(bus, k, n)
+            n += 1
+            assert d["fused"] == "1" and int(d["feature_stamp_ns"]) == bus.infra_stamp(k), d
+        infra.send_signal(signal.SIGKILL)                    # a crash, not a clean stop
+        infra.wait(timeout=30)
+        for k in (FRAMES_PER_SCENE, FRAMES_PER_SCENE + 1):   # scene 1 (no old feature within max_age)
+            d = frame(bus, k, n)
+            n += 1
+            assert d["fused"] == "0" and d["reason"] == "no feature within max_age after wait", d
+            assert float(d["waited_ms"]) >= WAIT_MS          # it gave the feature its wait_ms, then went on
+            assert int(d["feature_payload_bytes"]) == 0
+        infra = start_node("infra", ros_domain, tmp_path / "infra2.log", {"checkpoint": ck})
+        wait_ready(infra, tmp_path / "infra2.log")
+        bus.wait_matched(["/infrastructure/camera/image/compressed"])
+        # "up" = producing features: one infra-only frame of scene 0 (a minute away from scene 1, so never
+        # within max_age of what follows) warms the new process up (its first inference is the slowest)
+        n_feat = len(bus.got[FEATURE])
+        bus.publish_pair(2, sides=("infrastructure",))
+        bus.wait_count(FEATURE, n_feat + 1, timeout_s=120)
+        d = frame(bus, FRAMES_PER_SCENE + 2, n)
+        assert d["fused"] == "1" and int(d["feature_stamp_ns"]) == bus.infra_stamp(FRAMES_PER_SCENE + 2), d
+        assert int(d["frames_fused"]) == 3 and int(d["frames_vehicle_only"]) == 2
+        assert vehicle.poll() is None
+    finally:
+        codes = [stop(p) for p in (infra, vehicle)]
+        bus.close()
+    assert codes == [0, 0]

@@ -22,6 +22,10 @@ class TinySet:
     pairs: list
     _offline: dict = field(default_factory=dict)
 
+    def pairs_of_split(self, split: str) -> list:
+        from emiff_core.data import load_pairs
+        return load_pairs(self.root, split=split)
+
     def offline(self, wire: str = "fp32", no_infra: bool = False) -> list:
         """Detections per pair (data order) of the offline model, cached per (wire, no_infra)."""
         key = (wire, no_infra)

@@ -22,8 +22,10 @@ import math
 import os
 import random
 import shutil
+import signal
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clip", type=float, default=35.0, help="max L2 norm of the gradient")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--device", choices=DEVICE_CHOICES, default="auto")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads for torch (default: torch's choice)")
     p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=None,
                    help="CUDA mixed precision (bf16, else fp16 + GradScaler); default on for CUDA, off for CPU")
     p.add_argument("--seed", type=int, default=0)
@@ -127,6 +130,7 @@ def reseed(seed: int, rank: int, step: int) -> None:
 
 def worker_init(worker_id: int) -> None:
     """Seed each DataLoader worker from torch's per-worker seed (itself from seed, rank and epoch)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle (StopFlag)
     s = torch.initial_seed() % 2**32
     np.random.seed(s)
     random.seed(s)
@@ -173,39 +177,59 @@ def resume_from(out: Path, model: nn.Module, opt, sched, cfg: ModelConfig) -> tu
 
 
 # ---------------------------------------------------------------- the loop
-def train_step(model, ddp, batch, opt, scaler, args, device, amp: bool) -> dict[str, float]:
+@dataclass
+class Run:
+    """Everything one training process holds (no state that changes per step)."""
+    args: argparse.Namespace
+    cfg: ModelConfig
+    ds: PairDataset
+    model: nn.Module          # the bare model (checkpoints, loss, hashes)
+    ddp: nn.Module            # what forward goes through: the model, or its DDP wrapper
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.MultiStepLR
+    scaler: object            # GradScaler for CUDA fp16, else None
+    device: torch.device
+    amp: bool
+    rank: int
+    world: int
+    out: Path
+    steps_per_epoch: int
+    total_steps: int
+
+
+def train_step(r: Run, batch) -> dict[str, float]:
     """One optimizer step -> logged values (losses, grad_norm)."""
-    batch = batch.to(device)
-    with autocast(device, amp):
-        losses = forward_loss(ddp, model, batch)
-    total = losses["loss"]
-    opt.zero_grad(set_to_none=True)
-    if scaler is not None:
-        scaler.scale(total).backward()
-        scaler.unscale_(opt)
+    batch = batch.to(r.device)
+    with autocast(r.device, r.amp):
+        losses = forward_loss(r.ddp, r.model, batch)
+    r.opt.zero_grad(set_to_none=True)
+    if r.scaler is not None:
+        r.scaler.scale(losses["loss"]).backward()
+        r.scaler.unscale_(r.opt)  # clip the true gradient
     else:
-        total.backward()
-    params = [p for g in opt.param_groups for p in g["params"]]
-    grad_norm = torch.nn.utils.clip_grad_norm_(params, args.clip)
-    if scaler is not None:
-        scaler.step(opt)
-        scaler.update()
+        losses["loss"].backward()
+    params = [p for g in r.opt.param_groups for p in g["params"]]
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, r.args.clip)
+    if r.scaler is not None:
+        r.scaler.step(r.opt)
+        r.scaler.update()
     else:
-        opt.step()
+        r.opt.step()
     logged = {k: float(v.detach()) for k, v in losses.items()}
     logged["grad_norm"] = float(grad_norm)
     return logged
 
 
-def run(args) -> int:
+def setup_run(args) -> tuple[Run, int]:
+    """Build the process's Run; -> (run, number of pairs)."""
     rank, world, device = setup_distributed(args.device)
     amp = resolve_amp(args.amp, device)
-    out = Path(args.out)
     cfg = resolve(args.preset, args.variant, **parse_overrides(args.overrides))
     from emiff_core.data import load_pairs  # the reader (imported late: `emiff train --help` stays fast)
     pairs = load_pairs(args.data, split=args.split, split_file=args.split_file, limit=args.limit)
     ds = PairDataset(pairs, cfg, train=True, seed=args.seed, repeat=args.repeat)
     steps_per_epoch = math.ceil(math.ceil(len(ds) / world) / args.batch_size)
+    total = steps_per_epoch * args.epochs
     torch.manual_seed(args.seed)  # identical init on every rank
     model = make_model(cfg, args.wire).to(device)
     ddp = model
@@ -214,87 +238,128 @@ def run(args) -> int:
                                                   find_unused_parameters=True)
     opt = make_optimizer(model, args.lr, args.weight_decay, args.backbone_lr_mult)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones(args.epochs), gamma=0.1)
-    scaler = make_grad_scaler(device, amp)
-    step, epoch, skip = resume_from(out, model, opt, sched, cfg) if args.resume else (0, 0, 0)
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(
-            {"model": cfg.to_dict(), "args": vars(args), "world_size": world, "device": str(device), "amp": amp,
-             "pairs": len(pairs), "steps_per_epoch": steps_per_epoch, "milestones": milestones(args.epochs)}, indent=2))
-    total_steps = steps_per_epoch * args.epochs if args.max_steps is None else min(
-        args.max_steps, steps_per_epoch * args.epochs)
-    progress = Progress(total_steps, step, args.log_every) if rank == 0 else None
-    log = open(out / "metrics.jsonl", "a") if rank == 0 else None
+    return Run(args, cfg, ds, model, ddp, opt, sched, make_grad_scaler(device, amp), device, amp, rank, world,
+               Path(args.out), steps_per_epoch, total if args.max_steps is None else min(args.max_steps, total)), len(pairs)
+
+
+def run(args) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    r, n_pairs = setup_run(args)
+    step, epoch, skip = resume_from(r.out, r.model, r.opt, r.sched, r.cfg) if args.resume else (0, 0, 0)
+    progress = log = None
+    if r.rank == 0:  # only rank 0 writes
+        r.out.mkdir(parents=True, exist_ok=True)
+        (r.out / "config.json").write_text(json.dumps(
+            {"model": r.cfg.to_dict(), "args": vars(args), "world_size": r.world, "device": str(r.device),
+             "amp": r.amp, "pairs": n_pairs, "steps_per_epoch": r.steps_per_epoch,
+             "milestones": milestones(args.epochs)}, indent=2))
+        progress = Progress(r.total_steps, step, args.log_every)
+        log = open(r.out / "metrics.jsonl", "a")
     try:
-        step = _epochs(args, cfg, ds, model, ddp, opt, sched, scaler, device, amp, rank, world, out,
-                       steps_per_epoch, total_steps, step, epoch, skip, progress, log)
+        step = _epochs(r, step, epoch, skip, progress, log)
     finally:
         if log is not None:
             log.close()
-        if progress is not None:
             progress.close()
     if args.debug_rank_state:
-        sync_buffers(model, world)
-        (out / f"rank{rank}_state.json").write_text(json.dumps({"step": step, "sha256": state_hash(model)}))
-    if world > 1:
+        sync_buffers(r.model, r.world)
+        (r.out / f"rank{r.rank}_state.json").write_text(json.dumps({"step": step, "sha256": state_hash(r.model)}))
+    if r.world > 1:
         dist.barrier()
         dist.destroy_process_group()
     return 0
 
 
-def _epochs(args, cfg, ds, model, ddp, opt, sched, scaler, device, amp, rank, world, out, steps_per_epoch,
-            total_steps, step, epoch, skip, progress, log) -> int:
-    """The epoch loop; returns the last global step done."""
-    model.train()
-    while epoch < args.epochs and step < total_steps:
+class StopFlag:
+    """SIGINT/SIGTERM ask the loop to stop after the current step, save OUT/last.pt and exit (then --resume)."""
+
+    def __init__(self):
+        self.stop = False
+        self._old = {s: signal.signal(s, self._set) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _set(self, signum, frame) -> None:
+        self.stop = True
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def _epochs(r: Run, step: int, epoch: int, skip: int, progress, log) -> int:
+    """The epoch loop from (step, epoch, batches already done in it); returns the last global step done."""
+    r.model.train()
+    flag = StopFlag()
+    try:
+        return _epoch_loop(r, step, epoch, skip, progress, log, flag)
+    finally:
+        flag.restore()
+
+
+def _epoch_loop(r: Run, step: int, epoch: int, skip: int, progress, log, flag: StopFlag) -> int:
+    while epoch < r.args.epochs and step < r.total_steps and not flag.stop:
         b = skip
-        for batch in epoch_loader(ds, args, rank, world, epoch, skip):
-            reseed(args.seed, rank, step)
+        for batch in epoch_loader(r.ds, r.args, r.rank, r.world, epoch, skip):
+            reseed(r.args.seed, r.rank, step)
             t0 = time.perf_counter()
-            logged = reduce_mean(train_step(model, ddp, batch, opt, scaler, args, device, amp), world, device)
+            logged = reduce_mean(train_step(r, batch), r.world, r.device)
             step, b = step + 1, b + 1
-            if rank == 0:
-                rec = {"step": step, "epoch": epoch + b / steps_per_epoch, **logged, "lr": opt.param_groups[0]["lr"],
-                       "time_s": time.perf_counter() - t0}
+            if r.rank == 0:
+                rec = {"step": step, "epoch": epoch + b / r.steps_per_epoch, **logged,
+                       "lr": r.opt.param_groups[0]["lr"], "time_s": time.perf_counter() - t0}
                 log.write(json.dumps(rec) + "\n")
                 log.flush()
                 progress.update(step, epoch, rec)
-            if step >= total_steps:
+            flag.stop = _any_rank(flag.stop, r)
+            if step >= r.total_steps or flag.stop:
                 break
         skip = 0
-        if b >= steps_per_epoch:  # a whole epoch: next LR, epoch_K.pt
+        if b >= r.steps_per_epoch:  # a whole epoch: next LR (step policy by epoch, §1), epoch_K.pt
             epoch, b = epoch + 1, 0
-            sched.step()
-        _save(model, cfg, opt, sched, step, epoch, b, args, world, rank, out, epoch_end=(b == 0))
+            r.sched.step()
+        _save(r, step, epoch, b)
     return step
 
 
-def _save(model, cfg, opt, sched, step, epoch, b, args, world, rank, out, epoch_end: bool) -> None:
-    sync_buffers(model, world)
-    if rank != 0:
+def _any_rank(stop: bool, r: Run) -> bool:
+    """Stop together: one rank's signal stops every rank at the same step (else DDP would hang)."""
+    if r.world == 1:
+        return stop
+    t = torch.tensor([float(stop)], device=r.device)
+    dist.all_reduce(t)
+    return bool(t.item() > 0)
+
+
+def _save(r: Run, step: int, epoch: int, b: int) -> None:
+    """OUT/last.pt always; at an epoch end (b == 0) also OUT/epoch_K.pt, K = epochs done."""
+    sync_buffers(r.model, r.world)
+    if r.rank != 0:
         return
-    extra = train_state(opt, sched, step, epoch, b, args, world)
-    if not epoch_end:
-        save_checkpoint(out / "last.pt", model, cfg, extra)
+    extra = train_state(r.opt, r.sched, step, epoch, b, r.args, r.world)
+    if b != 0:
+        save_checkpoint(r.out / "last.pt", r.model, r.cfg, extra)
         return
-    path = save_checkpoint(out / f"epoch_{epoch}.pt", model, cfg, extra)
-    tmp = out / "last.pt.tmp"  # last.pt = the same bytes: a hard link where the file system allows it
+    path = save_checkpoint(r.out / f"epoch_{epoch}.pt", r.model, r.cfg, extra)
+    tmp = r.out / "last.pt.tmp"  # last.pt = the same bytes: a hard link where the file system allows it
     tmp.unlink(missing_ok=True)
     try:
         os.link(path, tmp)
     except OSError:
         shutil.copyfile(path, tmp)
-    tmp.replace(out / "last.pt")
+    tmp.replace(r.out / "last.pt")
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from emiff_core.data.errors import DatasetError
+    threads = torch.get_num_threads()
     try:
         return run(args)
     except (ValueError, OSError, DatasetError) as e:  # DatasetError, CheckpointError, ImageError, bad flags: one line
         print(f"emiff train: {e}", file=sys.stderr)
         return 1
+    finally:
+        torch.set_num_threads(threads)  # main() is also called in-process (tests): leave the caller's setting
 
 
 if __name__ == "__main__":

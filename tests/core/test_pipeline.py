@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from emiff_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from emiff_core.checkpoint import CheckpointError, export_checkpoint, load_checkpoint, save_checkpoint
 from emiff_core.data.pipeline import (MEAN_RGB, STD_RGB, ImageError, PairDataset, apply_pipeline, keep_ratio_size,
                                       make_collate, prepare_image, range_filter, sample_train_target)
 from emiff_core.data.types import CameraCalib, PairSample
@@ -191,6 +191,11 @@ def test_checkpoint_round_trip_weights_only_and_fp16(tmp_path):
     assert back.conv.weight.dtype == torch.float32 and state_h["bn.num_batches_tracked"] == 7
     torch.testing.assert_close(back.conv.weight, net.conv.weight, atol=1e-3, rtol=1e-3)
     assert (tmp_path / "h.pt").stat().st_size < (tmp_path / "a.pt").stat().st_size
+    export_checkpoint(tmp_path / "a.pt", tmp_path / "ship.pt")                # optimizer dropped, fp16
+    blob = torch.load(tmp_path / "ship.pt", weights_only=True)
+    assert blob["storage"] == "fp16" and "optimizer" not in blob["extra"] and blob["extra"]["step"] == 12
+    cfg3, state3, _ = load_checkpoint(tmp_path / "ship.pt")
+    assert cfg3 == cfg and state3["conv.weight"].dtype == torch.float32
 
 
 def test_checkpoint_errors(tmp_path):

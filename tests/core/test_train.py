@@ -34,7 +34,7 @@ def data_root(tmp_path_factory):
 
 def _args(root, out, *extra):
     return ["--preset", "tiny", "--data", str(root), "--split", "all", "--limit", "2", "--out", str(out),
-            "--epochs", "2", "--repeat", "1", "--device", "cpu", "--seed", "5", *SMALL, *extra]
+            "--epochs", "2", "--repeat", "1", "--device", "cpu", "--seed", "5", "--threads", "1", *SMALL, *extra]
 
 
 def _losses(out):
@@ -71,7 +71,8 @@ def test_resume_continues_the_same_loss_curve(data_root, tmp_path):
 def test_torchrun_two_ranks_end_with_identical_weights(data_root, tmp_path):
     out = tmp_path / "ddp"
     args = ["--preset", "tiny", "--data", str(data_root), "--split", "all", "--limit", "4", "--out", str(out),
-            "--epochs", "1", "--repeat", "1", "--device", "cpu", "--seed", "5", *SMALL, "--debug-rank-state"]
+            "--epochs", "1", "--repeat", "1", "--device", "cpu", "--seed", "5", "--threads", "1", *SMALL,
+            "--debug-rank-state"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                         "-m", "emiff_core.train", *args], env=env, capture_output=True, text=True, timeout=240)
@@ -99,7 +100,13 @@ def test_predict_split_writes_results_the_evaluator_reads(data_root, tmp_path):
     model = make_model(cfg)
     torch.nn.init.constant_(model.vehicle.head.conv_cls.bias, 2.0)  # every anchor scores > score_thr
     ck = save_checkpoint(tmp_path / "ck.pt", model, cfg)
-    out = predict_split(ck, data_root, "all", None, tmp_path / "res", "cpu", limit=3)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the machine's cores are shared: one thread per test process spins least
+    try:
+        out = predict_split(ck, data_root, "all", None, tmp_path / "res", "cpu", limit=3)
+        veh_dir = predict_split(ck, data_root, "all", None, tmp_path / "veh", "cpu", no_infra=True, limit=3)
+    finally:
+        torch.set_num_threads(threads)
     res = read_results(out)
     pairs = load_pairs(data_root, split="all", limit=3)
     assert sorted(res) == sorted(p.vehicle_id for p in pairs)
@@ -114,6 +121,24 @@ def test_predict_split_writes_results_the_evaluator_reads(data_root, tmp_path):
     table = ev.result()
     assert table["frames"] == 3 and table["ab_bytes"] == 12 * 16 * 4
     assert 0.0 <= table["bev"]["0.3"]["overall"] <= 100.0
-    veh = read_results(predict_split(ck, data_root, "all", None, tmp_path / "veh", "cpu", no_infra=True, limit=3))
+    veh = read_results(veh_dir)
     assert [v[3] for v in veh.values()] == [0.0, 0.0, 0.0]
     assert any(not np.array_equal(veh[k][2], res[k][2]) for k in res)  # the infra feature mattered
+
+
+def test_sigterm_saves_last_checkpoint_at_a_step(data_root, tmp_path):
+    import signal
+    import time
+    out = tmp_path / "stop"
+    proc = subprocess.Popen([sys.executable, "-m", "emiff_core.train", *_args(data_root, out, "--epochs", "50")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    metrics = out / "metrics.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (metrics.is_file() and metrics.read_text().strip()):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-2000:]
+    steps = [json.loads(x)["step"] for x in metrics.read_text().splitlines()]
+    _, _, extra = load_checkpoint(out / "last.pt")
+    assert 1 <= extra["step"] == steps[-1] < 100 and steps == list(range(1, len(steps) + 1))

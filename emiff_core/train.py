@@ -149,11 +149,14 @@ def epoch_loader(ds: PairDataset, args, rank: int, world: int, epoch: int, skip_
 
 
 # ---------------------------------------------------------------- checkpoints of a run
-def train_state(opt, sched, step: int, epoch: int, batch_in_epoch: int, args, world: int) -> dict:
-    return {"optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step, "epoch": epoch,
-            "batch_in_epoch": batch_in_epoch, "rng": {"scheme": "SeedSequence([seed, rank, step]) per step",
-                                                      "seed": args.seed, "world_size": world},
-            "args": {k: v for k, v in vars(args).items() if k != "debug_rank_state"}}
+def train_state(r: "Run", step: int, epoch: int, batch_in_epoch: int) -> dict:
+    """What --resume needs besides the weights. The global RNGs are reseeded from (seed, rank, step) at
+    every step, so (seed, step) is their whole state; data augmentation is keyed by (seed, epoch, index)."""
+    return {"optimizer": r.opt.state_dict(), "scheduler": r.sched.state_dict(),
+            "scaler": r.scaler.state_dict() if r.scaler is not None else None,
+            "step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch,
+            "rng": {"scheme": "SeedSequence([seed, rank, step]) per step", "seed": r.args.seed, "world_size": r.world},
+            "args": {k: v for k, v in vars(r.args).items() if k != "debug_rank_state"}}
 
 
 def state_hash(model: nn.Module) -> str:
@@ -164,15 +167,18 @@ def state_hash(model: nn.Module) -> str:
     return h.hexdigest()
 
 
-def resume_from(out: Path, model: nn.Module, opt, sched, cfg: ModelConfig) -> tuple[int, int, int]:
-    """Load OUT/last.pt into model/optimizer/scheduler -> (step, epoch, batch_in_epoch)."""
-    ck_cfg, state, extra = load_checkpoint(out / "last.pt")
-    if ck_cfg != cfg:
-        raise ValueError(f"{out / 'last.pt'}: config differs from this run's ({ck_cfg.preset}/{ck_cfg.variant} "
-                         f"vs {cfg.preset}/{cfg.variant}); resume with the same --preset/--variant")
-    model.load_state_dict(state)
-    opt.load_state_dict(extra["optimizer"])
-    sched.load_state_dict(extra["scheduler"])
+def resume_from(r: "Run") -> tuple[int, int, int]:
+    """Load OUT/last.pt into model/optimizer/scheduler/scaler -> (step, epoch, batch_in_epoch)."""
+    path = r.out / "last.pt"
+    ck_cfg, state, extra = load_checkpoint(path)
+    if ck_cfg != r.cfg:
+        diff = sorted(k for k, v in ck_cfg.to_dict().items() if r.cfg.to_dict()[k] != v)
+        raise ValueError(f"{path}: config differs from this run's in {diff}; resume with the same --preset/--variant/--set")
+    r.model.load_state_dict(state)
+    r.opt.load_state_dict(extra["optimizer"])
+    r.sched.load_state_dict(extra["scheduler"])
+    if r.scaler is not None and extra.get("scaler"):
+        r.scaler.load_state_dict(extra["scaler"])
     return int(extra["step"]), int(extra["epoch"]), int(extra["batch_in_epoch"])
 
 
@@ -246,7 +252,7 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     r, n_pairs = setup_run(args)
-    step, epoch, skip = resume_from(r.out, r.model, r.opt, r.sched, r.cfg) if args.resume else (0, 0, 0)
+    step, epoch, skip = resume_from(r) if args.resume else (0, 0, 0)
     progress = log = None
     if r.rank == 0:  # only rank 0 writes
         r.out.mkdir(parents=True, exist_ok=True)
@@ -335,7 +341,7 @@ def _save(r: Run, step: int, epoch: int, b: int) -> None:
     sync_buffers(r.model, r.world)
     if r.rank != 0:
         return
-    extra = train_state(r.opt, r.sched, step, epoch, b, r.args, r.world)
+    extra = train_state(r, step, epoch, b)
     if b != 0:
         save_checkpoint(r.out / "last.pt", r.model, r.cfg, extra)
         return

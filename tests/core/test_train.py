@@ -66,6 +66,7 @@ def test_resume_continues_the_same_loss_curve(data_root, tmp_path):
         torch.testing.assert_close(sa[k], sb[k], rtol=1e-5, atol=1e-6)
     cfg = json.loads((straight / "config.json").read_text())
     assert cfg["model"]["image_size"] == [128, 72] and cfg["milestones"] == [1, 2]
+    assert train_main(_args(data_root, split, "--resume", "--set", "infra_dropout=0.5")) == 1  # other config
 
 
 def test_torchrun_two_ranks_end_with_identical_weights(data_root, tmp_path):

@@ -97,7 +97,7 @@ def main() -> int:
             ok, why = False, f"no step within {a.timeout_s:.0f} s"
         rows.append(json.loads(r.stdout.strip().splitlines()[-1]) if ok else {"preset": preset, "error": why})
         print(f"done {preset}", file=sys.stderr)
-    print("| preset | params (M) | input (WxH) | grid (XxYxZ) | step (s, median) | peak RSS (MB) | threads |")
+    print("| preset | params (M) | padded input (WxH) | grid (XxYxZ) | step (s, median) | peak RSS (MB) | threads |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         if "error" in r:

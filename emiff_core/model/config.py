@@ -115,15 +115,14 @@ class ModelConfig:
 # Presets: short overrides of the paper defaults. Copy one and edit it to make your own.
 PRESETS: dict[str, dict] = {
     "paper": {},
-    # Same architecture, smaller (sized with `emiff model --preset lite`, counted MACs per frame): R18 and C=32
-    # (the FC still sends c=1 channel, CCR 32); images at 1/6 of DAIR's 1920x1080 (320x180, padded 320x192),
-    # train scales +-5% as in the paper's 'range' (§1); a 62x72x4 grid (1.49 x 1.10 x 0.96 m cells over the
-    # paper's range; z 4 -> 2 -> 1, so the neck's last conv has kz=1) and a 32-channel BEV. About 7.2 GMACs a
-    # frame (2D 5.6 G, 3D neck 1.6 G), so a batch-2 training step (forward + backward, ~6x that) stays near a
-    # second or two on 2 idle CPU cores (thousands of steps an hour) and inference well under 1 s. The old
-    # 480x270 / 124x144x8 setting cost 37.6 G a frame, 25 G of it in the 3D neck.
+    # Same architecture, smaller: R18 and C=32 (the FC still sends c=1 channel, CCR 32); images at 1/6 of
+    # DAIR's 1920x1080 (320x180, padded 320x192), train scales +-5% as in the paper's 'range' (§1); a
+    # 93x108x4 grid over the paper's range (0.99 x 0.73 x 0.96 m cells; z 4 -> 2 -> 1, so the neck's last conv
+    # has kz=1) and a 32-channel BEV. The BEV cell is fine enough that every car's best anchor reaches the
+    # assigner's min_pos_iou 0.45 (a 62x72 grid left many cars without a positive anchor), at ~2.2 s per
+    # batch-2 training step on 2 idle cores (62x72: ~1.8 s). `emiff model --preset lite` prints the MACs.
     "lite": dict(depth=18, channels=32, image_size=(320, 180), train_scales=((304, 171), (336, 189)),
-                 n_voxels=(62, 72, 4), neck_channels=32, ccm_mid_channels=32, ccr=32),
+                 n_voxels=(93, 108, 4), neck_channels=32, ccm_mid_channels=32, ccr=32),
     # Seconds per step: tests and CI. About 2 GMACs a frame. Its 3 m cells are too coarse for most cars to
     # get a positive anchor; tests that need positives place the box on an anchor.
     "tiny": dict(depth=18, channels=16, image_size=(192, 108), train_scales=((184, 104), (200, 112)),

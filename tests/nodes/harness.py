@@ -20,6 +20,10 @@ from emiff_cli.launch import wait_for_line
 
 REPO = Path(__file__).resolve().parents[2]
 DETECTIONS, FEATURE, DIAGNOSTICS = "/vehicle/emiff/detections", "/infrastructure/emiff/feature", "/diagnostics"
+INFRA_INPUTS = ["/infrastructure/camera/image/compressed", "/infrastructure/camera/camera_info",
+                "/infrastructure/camera/pose"]
+VEHICLE_INPUTS = ["/vehicle/camera/image/compressed", "/vehicle/camera/camera_info", "/vehicle/camera/pose",
+                  "/vehicle/pose"]
 
 
 @dataclass
@@ -104,12 +108,23 @@ class Bus:
         return sel()
 
     def wait_matched(self, topics: list[str], timeout_s: float = 60.0) -> None:
-        """Until each of our publishers on `topics` has a matched reader."""
+        """Until each of our publishers on `topics` has a matched reader. (A killed reader stays matched until
+        its DDS lease runs out, so after a restart this proves nothing: see `until_feature`.)"""
         pubs = [self.feature_pub if t == FEATURE else self.pubs[t] for t in topics]
         deadline = time.monotonic() + timeout_s
         while any(p.get_subscription_count() == 0 for p in pubs):
             assert time.monotonic() < deadline, f"no reader on {[p.topic_name for p in pubs if not p.get_subscription_count()]}"
             time.sleep(0.05)
+
+    def until_feature(self, k: int, tries: int = 30, each_s: float = 5.0) -> None:
+        """Publish pair k's infrastructure side until a feature comes back: an infrastructure node is then up
+        (matched on all three inputs, model warm: a fresh process's first inference is the slowest)."""
+        for _ in range(tries):
+            n = len(self.got[FEATURE])
+            self.publish_pair(k, sides=("infrastructure",))
+            if self.wait_for(lambda: len(self.got[FEATURE]) > n, each_s):
+                return
+        raise AssertionError(f"no feature after {tries} tries of pair {k}")
 
     def close(self) -> None:
         self.executor.shutdown()

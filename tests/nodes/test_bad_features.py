@@ -13,7 +13,7 @@ import pytest
 from msg_codec.feature_frame import FeatureFrame, encode_frame, frame_to_msg
 from msg_codec.markers import marker_array_to_boxes
 from tests.nodes.conftest import assert_same_boxes
-from tests.nodes.harness import DETECTIONS, DIAGNOSTICS, Bus, start_node, stop, vehicle_diag, wait_ready
+from tests.nodes.harness import DETECTIONS, DIAGNOSTICS, VEHICLE_INPUTS, Bus, start_node, stop, vehicle_diag, wait_ready
 
 pytestmark = pytest.mark.ros
 HEADER = 280          # msg_codec/feature_frame.py layout: shape at 12 (4 x u32), version at 4, payload at 280
@@ -66,7 +66,7 @@ def test_bad_feature_messages_cost_one_line_each(ros_domain, tiny_set, tmp_path)
     assert len(cases) == n_good
     try:
         wait_ready(vehicle, log)
-        bus.wait_matched(["/vehicle/camera/image/compressed", "/infrastructure/emiff/feature"])
+        bus.wait_matched(VEHICLE_INPUTS + ["/infrastructure/emiff/feature"])
         only = tiny_set.offline(no_infra=True)
         for k, (what, data, _) in enumerate(cases):
             msg = frame_to_msg(data, bus.infra_stamp(k))

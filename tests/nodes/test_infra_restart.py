@@ -8,10 +8,11 @@ import signal
 import pytest
 
 from tests.nodes.conftest import FRAMES_PER_SCENE
-from tests.nodes.harness import DETECTIONS, DIAGNOSTICS, FEATURE, Bus, start_node, stop, vehicle_diag, wait_ready
+from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, INFRA_INPUTS, VEHICLE_INPUTS, Bus, start_node, stop,
+                                 vehicle_diag, wait_ready)
 
 pytestmark = pytest.mark.ros
-WAIT_MS = 1500.0
+WAIT_MS = 3000.0
 
 
 def frame(bus: Bus, k: int, n_before: int) -> dict[str, str]:
@@ -33,7 +34,8 @@ def test_infra_killed_then_restarted(ros_domain, tiny_set, tmp_path):
     try:
         wait_ready(vehicle, tmp_path / "vehicle.log")
         wait_ready(infra, tmp_path / "infra1.log")
-        bus.wait_matched(["/vehicle/camera/image/compressed", "/infrastructure/camera/image/compressed"])
+        bus.wait_matched(VEHICLE_INPUTS + INFRA_INPUTS)
+        bus.until_feature(FRAMES_PER_SCENE - 1)              # 300+ ms after pairs 0 and 1: never used by them
         n = 0
         for k in (0, 1):                                     # scene 0: fused with the pair's own feature
             d = frame(bus, k, n)
@@ -49,12 +51,7 @@ def test_infra_killed_then_restarted(ros_domain, tiny_set, tmp_path):
             assert int(d["feature_payload_bytes"]) == 0
         infra = start_node("infra", ros_domain, tmp_path / "infra2.log", {"checkpoint": ck})
         wait_ready(infra, tmp_path / "infra2.log")
-        bus.wait_matched(["/infrastructure/camera/image/compressed"])
-        # "up" = producing features: one infra-only frame of scene 0 (a minute away from scene 1, so never
-        # within max_age of what follows) warms the new process up (its first inference is the slowest)
-        n_feat = len(bus.got[FEATURE])
-        bus.publish_pair(2, sides=("infrastructure",))
-        bus.wait_count(FEATURE, n_feat + 1, timeout_s=120)
+        bus.until_feature(2)                                 # scene 0: a minute away from scene 1
         d = frame(bus, FRAMES_PER_SCENE + 2, n)
         assert d["fused"] == "1" and int(d["feature_stamp_ns"]) == bus.infra_stamp(FRAMES_PER_SCENE + 2), d
         assert int(d["frames_fused"]) == 3 and int(d["frames_vehicle_only"]) == 2

@@ -1,0 +1,128 @@
+"""Node overhead and end-to-end latency at a preset (default lite), two node processes on this machine.
+
+    .venv/bin/python bench/bench_nodes.py [--preset lite] [--pairs 8] [--checkpoint CK] [--data ROOT]
+
+Frames go one at a time (the next pair is published when the previous detections arrived), so each number
+is one frame's own cost, not queueing. Reported:
+  - per node, the share of callback time spent outside the model call (target < 5 %): infrastructure =
+    (callback time - model time) / callback time over all frames; vehicle = the same, with its io callbacks
+    (subscriptions, pairing timer) added to the callback time;
+  - end-to-end latency: vehicle image published -> detections received in this process (it includes the
+    infrastructure node's work, since the vehicle waits for the frame's own feature), p50 / p95;
+  - the nodes' stage latencies from /diagnostics.
+Without --checkpoint a randomly initialised checkpoint of the preset is used (timing does not depend on
+the weights; its classifier is spread out so that NMS sees boxes). Without --data, synthetic pairs at the
+default 960x540 are generated into a temporary folder.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from msg_codec.diagnostics import diagnostic_values  # noqa: E402
+from msg_codec.ros_env import ros_env  # noqa: E402
+from tests.nodes.harness import DETECTIONS, DIAGNOSTICS, INFRA_INPUTS, VEHICLE_INPUTS, Bus, start_node, stop, wait_ready  # noqa: E402
+
+
+def make_checkpoint(preset: str, path: Path) -> Path:
+    import torch
+    from emiff_core.checkpoint import save_checkpoint
+    from emiff_core.model.config import resolve
+    from emiff_core.model.detector import EmiffDetector
+    torch.manual_seed(0)
+    cfg = resolve(preset, score_thr=0.2)
+    model = EmiffDetector(cfg)
+    with torch.no_grad():
+        torch.nn.init.normal_(model.vehicle.head.conv_cls.weight, std=30.0)
+        model.vehicle.head.conv_cls.bias.fill_(-6.0)
+    return save_checkpoint(path, model, cfg)
+
+
+def pct(v) -> str:
+    v = np.asarray(v, np.float64)
+    return f"{np.percentile(v, 50):8.1f} {np.percentile(v, 95):8.1f}"
+
+
+def run(a, work: Path) -> None:
+    from replay.convert import convert
+    from replay.synthetic.cli import generate
+    root = a.data
+    if root is None:
+        root = work / "dair"
+        generate(root, a.pairs, seed=3, frames_per_scene=a.pairs, workers=2, progress=None)
+    convert(root, work / "pairs.mcap", split="all", limit=a.pairs, progress=False)
+    ck = a.checkpoint or make_checkpoint(a.preset, work / f"{a.preset}.pt")
+    env = ros_env(domain_id=a.domain, log_dir=work)
+    bus = Bus(env, work / "pairs.mcap")
+    logs = {k: work / f"{k}.log" for k in ("infra", "vehicle")}
+    nodes = {"infra": start_node("infra", env, logs["infra"], {"checkpoint": ck, "wire": a.wire}),
+             "vehicle": start_node("vehicle", env, logs["vehicle"], {"checkpoint": ck, "wait_ms": 60000.0})}
+    e2e = []
+    try:
+        for k, p in nodes.items():
+            wait_ready(p, logs[k], 300)
+        bus.wait_matched(VEHICLE_INPUTS + INFRA_INPUTS)
+        for k in range(len(bus.pairs)):
+            bus.publish_pair(k, sides=("infrastructure",))
+            t0 = time.time_ns()
+            bus.publish_pair(k, sides=("vehicle",))
+            r = bus.wait_count(DETECTIONS, k + 1, timeout_s=300)[-1]
+            e2e.append((r.recv_ns - t0) / 1e6)
+        bus.wait_count(DIAGNOSTICS, len(bus.pairs), 30, name="emiff_vehicle_node")
+    finally:
+        codes = {k: stop(p) for k, p in nodes.items()}
+        bus.close()
+    report(bus, e2e, a, codes)
+
+
+def report(bus: Bus, e2e: list[float], a, codes) -> None:
+    got = bus.got[DIAGNOSTICS]
+    v = [diagnostic_values(r.msg, "emiff_vehicle_node") for r in got]
+    i = [diagnostic_values(r.msg, "emiff_infra_node") for r in got]
+    v, i = [d for d in v if d], [d for d in i if d]
+    skip = 1 if len(v) > 2 else 0          # the first frame of a fresh process includes one-off initialisation
+    v, i, e2e = v[skip:], i[skip:], e2e[skip:]
+    f = lambda ds, k: [float(d[k]) for d in ds]  # noqa: E731
+    io_s = float(v[-1]["io_s"]) if v else 0.0    # cumulative over the run (all frames, incl. the first)
+    n_all = len(v) + skip
+    v_cb, v_model = sum(f(v, "frame_ms")) + 1e3 * io_s * len(v) / n_all, sum(f(v, "model_ms"))
+    i_cb, i_model = sum(f(i, "frame_ms")), sum(f(i, "model_ms"))
+    print(f"preset {a.preset}, wire {a.wire}, {len(e2e)} frames timed (first frame dropped), exit codes {codes}")
+    print("| node | callback ms/frame | model ms/frame | outside the model |")
+    print("|---|---|---|---|")
+    for name, cb, model, n in (("infrastructure", i_cb, i_model, len(i)), ("vehicle", v_cb, v_model, len(v))):
+        print(f"| {name} | {cb / n:.1f} | {model / n:.1f} | {100 * (cb - model) / cb:.2f} % |")
+    print("\nlatency ms                       p50      p95")
+    print(f"end to end (publish -> dets) {pct(e2e)}")
+    for name, ds, keys in (("infra", i, ("prepare_ms", "model_ms", "encode_ms", "frame_ms")),
+                           ("vehicle", v, ("prepare_ms", "model_ms", "frame_ms", "waited_ms"))):
+        for k in keys:
+            print(f"  {name + '.' + k:<27}{pct(f(ds, k))}")
+    print(f"feature: {v[-1]['feature_payload_bytes']} B payload, {v[-1]['feature_frame_bytes']} B frame; "
+          f"fused {sum(d['fused'] == '1' for d in v)}/{len(v)}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--preset", default="lite")
+    p.add_argument("--pairs", type=int, default=8)
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--data", type=Path, default=None)
+    p.add_argument("--wire", default="fp32")
+    p.add_argument("--domain", type=int, default=57, help="ROS_DOMAIN_ID for this run (1..101)")
+    a = p.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="bench_nodes_") as d:
+        run(a, Path(d))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

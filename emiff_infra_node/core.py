@@ -24,6 +24,17 @@ class SetupError(ValueError):
     """A node parameter that cannot work (checkpoint, preset, device, wire); one line, names the parameter."""
 
 
+def device_of(device: str) -> torch.device:
+    """The `device` parameter as a torch device, or one clear SetupError."""
+    try:
+        dev = torch.device(device)
+    except RuntimeError as e:
+        raise SetupError(f"parameter device {device!r}: {e}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise SetupError(f"parameter device {device!r}: CUDA is not available on this machine")
+    return dev
+
+
 @dataclass(frozen=True)
 class WireSetting:
     dtype: str          # fp32 | fp16 | int8
@@ -54,10 +65,8 @@ def load_model(checkpoint: str, preset: str, device: str, half_cls=InfraHalf) ->
     if preset and preset != cfg.preset:
         raise SetupError(f"parameter preset {preset!r} does not match the checkpoint's preset {cfg.preset!r} "
                          f"({checkpoint or 'shipped default'}); pass preset:={cfg.preset} or another checkpoint")
+    dev = device_of(device)
     try:
-        dev = torch.device(device)
-        if dev.type == "cuda" and not torch.cuda.is_available():
-            raise SetupError(f"parameter device {device!r}: CUDA is not available on this machine")
         half = half_cls(cfg)
         load_half(half, state)
     except (ValueError, RuntimeError) as e:

@@ -28,6 +28,17 @@ class SetupError(ValueError):
     """A node parameter that cannot work (checkpoint, preset, device); one line, names the parameter."""
 
 
+def device_of(device: str) -> torch.device:
+    """The `device` parameter as a torch device, or one clear SetupError."""
+    try:
+        dev = torch.device(device)
+    except RuntimeError as e:
+        raise SetupError(f"parameter device {device!r}: {e}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise SetupError(f"parameter device {device!r}: CUDA is not available on this machine")
+    return dev
+
+
 class FeatureMismatch(ValueError):
     """A well-formed feature frame that this model cannot use (shape or padding of another preset)."""
 
@@ -41,9 +52,7 @@ def load_model(checkpoint: str, preset: str, device: str) -> tuple[ModelConfig, 
     if preset and preset != cfg.preset:
         raise SetupError(f"parameter preset {preset!r} does not match the checkpoint's preset {cfg.preset!r} "
                          f"({checkpoint or 'shipped default'}); pass preset:={cfg.preset} or another checkpoint")
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise SetupError(f"parameter device {device!r}: CUDA is not available on this machine")
+    dev = device_of(device)
     try:
         half = VehicleHalf(cfg)
         load_half(half, state)

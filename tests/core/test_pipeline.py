@@ -201,7 +201,7 @@ def test_checkpoint_round_trip_weights_only_and_fp16(tmp_path):
 def test_checkpoint_errors(tmp_path):
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         load_checkpoint(tmp_path / "missing.pt")
-    (tmp_path / "junk.pt").write_bytes(b"\x80\x04junk")
+    (tmp_path / "junk.pt").write_bytes(b"\x80\x02junk")
     with pytest.raises(CheckpointError, match="weights_only"):
         load_checkpoint(tmp_path / "junk.pt")
     torch.save({"model": {}}, tmp_path / "other.pt")

@@ -71,8 +71,9 @@ class Bottleneck(nn.Module):
 class ResNet(nn.Module):
     """forward(img (Tensor[B, 3, H, W])) -> 4 maps (Tensor[B, c_l, H/2^(l+2), W/2^(l+2)]), l = 0..3."""
 
-    def __init__(self, depth: int = 50, frozen_stages: int = 1):
+    def __init__(self, depth: int = 50, frozen_stages: int = 1, norm_eval: bool = True):
         super().__init__()
+        self.norm_eval = norm_eval
         kind, blocks = _LAYOUT[depth] if depth in _LAYOUT else (None, None)
         if kind is None:
             raise ValueError(f"ResNet depth {depth}: expected one of {sorted(_LAYOUT)}")
@@ -103,11 +104,19 @@ class ResNet(nn.Module):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
     def _freeze(self) -> None:
-        """§2: frozen_stages=1 freezes the stem and layer1; BN affine params never train (requires_grad False)."""
-        frozen = [self.conv1, self.bn1] + [getattr(self, f"layer{i}") for i in range(1, self.frozen_stages + 1)]
+        """§2: frozen_stages=1 freezes the stem and layer1; BN affine params never train (requires_grad False).
+
+        As in mmdet, frozen_stages=0 freezes only the stem and -1 nothing; norm_eval=False lets every BN train
+        (statistics and affine): that is for backbones trained from scratch (no ImageNet weights), where frozen
+        identity BNs and a frozen random stem would leave the network un-normalised.
+        """
+        frozen = [] if self.frozen_stages < 0 else [self.conv1, self.bn1]
+        frozen += [getattr(self, f"layer{i}") for i in range(1, self.frozen_stages + 1)]
         for mod in frozen:
             for p in mod.parameters():
                 p.requires_grad_(False)
+        if not self.norm_eval:
+            return
         for m in self.modules():
             if isinstance(m, nn.BatchNorm2d):
                 for p in m.parameters():
@@ -116,6 +125,8 @@ class ResNet(nn.Module):
     def train(self, mode: bool = True) -> "ResNet":
         """norm_eval=True (§2): every BN keeps using its running statistics, also in training."""
         super().train(mode)
+        if not self.norm_eval:
+            return self
         for m in self.modules():
             if isinstance(m, nn.BatchNorm2d):
                 m.eval()

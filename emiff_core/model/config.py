@@ -18,7 +18,8 @@ class ModelConfig:
     variant: str = "emiff"
     # -- 2D part (§2): ResNet + FPN per side, separate weights
     depth: int = 50                      # ResNet depth: 18, 34, 50, 101
-    frozen_stages: int = 1               # stem + layer1 frozen, every backbone BN in eval mode (§2)
+    frozen_stages: int = 1               # stem + layer1 frozen (§2); 0: stem only, -1: nothing (mmdet's meaning)
+    norm_eval: bool = True               # every backbone BN in eval mode with frozen affine params (§2)
     channels: int = 64                   # FPN output channels C (`_dim_`)
     # -- input (§1): test resize keeps the aspect ratio to fit (W, H), then pads bottom/right
     image_size: tuple[int, int] = (960, 540)
@@ -121,7 +122,9 @@ PRESETS: dict[str, dict] = {
     # has kz=1) and a 32-channel BEV. The BEV cell is fine enough that every car's best anchor reaches the
     # assigner's min_pos_iou 0.45 (a 62x72 grid left many cars without a positive anchor), at ~2.2 s per
     # batch-2 training step on 2 idle cores (62x72: ~1.8 s). `emiff model --preset lite` prints the MACs.
-    "lite": dict(depth=18, channels=32, image_size=(320, 180), train_scales=((304, 171), (336, 189)),
+    # The backbones train from scratch here (no ImageNet weights are downloaded), so nothing is frozen and
+    # the backbone BNs train (frozen_stages=-1, norm_eval=False); the paper freezes a pretrained stem (§2).
+    "lite": dict(depth=18, frozen_stages=-1, norm_eval=False, channels=32, image_size=(320, 180), train_scales=((304, 171), (336, 189)),
                  n_voxels=(93, 108, 4), neck_channels=32, ccm_mid_channels=32, ccr=32),
     # Seconds per step: tests and CI. About 2 GMACs a frame. Its 3 m cells are too coarse for most cars to
     # get a positive anchor; tests that need positives place the box on an anchor.

@@ -23,7 +23,7 @@ class InfraHalf(nn.Module):
         if not cfg.use_infra:
             raise ValueError(f"variant {cfg.variant!r} has no infrastructure path; InfraHalf is not used")
         self.cfg = cfg
-        self.backbone = ResNet(cfg.depth, cfg.frozen_stages)
+        self.backbone = ResNet(cfg.depth, cfg.frozen_stages, cfg.norm_eval)
         self.neck = FPN(stage_channels(cfg.depth), cfg.channels)
         self.encoder = FCEncoder(cfg.channels, cfg.fc_channels, cfg.fc_layers) if cfg.use_fc else None
 

@@ -40,7 +40,7 @@ class VehicleHalf(nn.Module):
         self.cfg = cfg
         C = cfg.channels
         if cfg.use_vehicle:
-            self.backbone = ResNet(cfg.depth, cfg.frozen_stages)
+            self.backbone = ResNet(cfg.depth, cfg.frozen_stages, cfg.norm_eval)
             self.neck = FPN(stage_channels(cfg.depth), C)
             self.mfc_v = MFC(C) if cfg.use_mca else None
         if cfg.use_infra:

@@ -62,9 +62,9 @@ class Bus:
         self.feature_pub = self.node.create_publisher(CompressedImage, FEATURE, FEAT_QOS)
         self.cond = threading.Condition()
         self.got: dict[str, list[Received]] = defaultdict(list)
-        for topic, cls, qos in ((DETECTIONS, MarkerArray, DET_QOS), (DIAGNOSTICS, DiagnosticArray, DIAG_QOS),
-                                (FEATURE, CompressedImage, FEAT_QOS)):
-            self.node.create_subscription(cls, topic, lambda msg, topic=topic: self._on(topic, msg), qos)
+        self.subs = {topic: self.node.create_subscription(cls, topic, lambda msg, topic=topic: self._on(topic, msg), qos)
+                     for topic, cls, qos in ((DETECTIONS, MarkerArray, DET_QOS), (DIAGNOSTICS, DiagnosticArray, DIAG_QOS),
+                                             (FEATURE, CompressedImage, FEAT_QOS))}
         self.pairs = pairs_of(mcap) if mcap is not None else []
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
@@ -116,15 +116,28 @@ class Bus:
             assert time.monotonic() < deadline, f"no reader on {[p.topic_name for p in pubs if not p.get_subscription_count()]}"
             time.sleep(0.05)
 
-    def until_feature(self, k: int, tries: int = 30, each_s: float = 5.0) -> None:
+    def wait_writers(self, topics: list[str], timeout_s: float = 60.0) -> None:
+        """Until each of our subscriptions on `topics` has a matched writer (nothing published is missed)."""
+        deadline = time.monotonic() + timeout_s
+        while any(self.subs[t].get_publisher_count() == 0 for t in topics):
+            assert time.monotonic() < deadline, f"no writer on {[t for t in topics if not self.subs[t].get_publisher_count()]}"
+            time.sleep(0.05)
+
+    def until_feature(self, k: int, tries: int = 6, each_s: float = 20.0, quiet_s: float = 2.0) -> None:
         """Publish pair k's infrastructure side until a feature comes back: an infrastructure node is then up
-        (matched on all three inputs, model warm: a fresh process's first inference is the slowest)."""
+        (matched on all three inputs, model warm: a fresh process's first inference is the slowest). Then wait
+        until no more features come for quiet_s, so that no retried frame is still queued in the node."""
         for _ in range(tries):
             n = len(self.got[FEATURE])
             self.publish_pair(k, sides=("infrastructure",))
             if self.wait_for(lambda: len(self.got[FEATURE]) > n, each_s):
+                break
+        else:
+            raise AssertionError(f"no feature after {tries} tries of pair {k}")
+        while True:
+            n = len(self.got[FEATURE])
+            if not self.wait_for(lambda: len(self.got[FEATURE]) > n, quiet_s):
                 return
-        raise AssertionError(f"no feature after {tries} tries of pair {k}")
 
     def close(self) -> None:
         self.executor.shutdown()

@@ -8,11 +8,11 @@ import signal
 import pytest
 
 from tests.nodes.conftest import FRAMES_PER_SCENE
-from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, INFRA_INPUTS, VEHICLE_INPUTS, Bus, start_node, stop,
+from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, FEATURE, INFRA_INPUTS, VEHICLE_INPUTS, Bus, start_node, stop,
                                  vehicle_diag, wait_ready)
 
 pytestmark = pytest.mark.ros
-WAIT_MS = 3000.0
+WAIT_MS = 5000.0
 
 
 def frame(bus: Bus, k: int, n_before: int) -> dict[str, str]:
@@ -53,7 +53,9 @@ def test_infra_killed_then_restarted(ros_domain, tiny_set, tmp_path):
         wait_ready(infra, tmp_path / "infra2.log")
         bus.until_feature(2)                                 # scene 0: a minute away from scene 1
         d = frame(bus, FRAMES_PER_SCENE + 2, n)
-        assert d["fused"] == "1" and int(d["feature_stamp_ns"]) == bus.infra_stamp(FRAMES_PER_SCENE + 2), d
+        seen = [(r.stamp_ns, r.recv_ns) for r in bus.got[FEATURE]]      # for the failure message
+        dets = [(r.stamp_ns, r.recv_ns) for r in bus.got[DETECTIONS]]
+        assert d["fused"] == "1" and int(d["feature_stamp_ns"]) == bus.infra_stamp(FRAMES_PER_SCENE + 2), (d, seen, dets)
         assert int(d["frames_fused"]) == 3 and int(d["frames_vehicle_only"]) == 2
         assert vehicle.poll() is None
     finally:

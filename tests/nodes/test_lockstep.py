@@ -1,4 +1,4 @@
-"""replay + infrastructure node + vehicle node as separate processes (launch.py), lock-step replay: one
+"""replay + infrastructure node + vehicle node as separate processes, lock-step replay: one
 detections message per vehicle frame, in order, stamp = vehicle stamp, boxes equal to the offline model's
 (fused, int8 per-channel wire with zstd) and /diagnostics saying fused with the pair's own feature."""
 from __future__ import annotations
@@ -7,11 +7,11 @@ import sys
 
 import pytest
 
-from emiff_cli.launch import Launcher, Proc, exit_status
+from emiff_cli.launch import Launcher, Proc
 from msg_codec.markers import marker_array_to_boxes
 from replay.convert import GT_BOXES, TOPIC_TYPES
 from tests.nodes.conftest import assert_same_boxes
-from tests.nodes.harness import DETECTIONS, DIAGNOSTICS, Bus, vehicle_diag
+from tests.nodes.harness import DETECTIONS, DIAGNOSTICS, Bus, start_node, stop, vehicle_diag, wait_ready
 
 pytestmark = pytest.mark.ros
 WIRE = "int8-per-channel"
@@ -19,26 +19,27 @@ WIRE = "int8-per-channel"
 
 def test_lockstep_online_equals_offline(ros_domain, tiny_set, tmp_path):
     bus = Bus(ros_domain)  # listens only: detections and diagnostics
-    ck, py = str(tiny_set.checkpoint), sys.executable
+    ck = str(tiny_set.checkpoint)
     inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
-    procs = [
-        Proc("infra", [py, "-m", "emiff_infra_node", "--ros-args", "-p", f"checkpoint:={ck}", "-p", "preset:=tiny",
-                       "-p", f"wire:={WIRE}", "-p", "zstd:=true"], ros_domain, tmp_path / "infra.log"),
-        Proc("vehicle", [py, "-m", "emiff_vehicle_node", "--ros-args", "-p", f"checkpoint:={ck}", "-p", "wait_ms:=60000.0"],
-             ros_domain, tmp_path / "vehicle.log"),
-        Proc("replay", [py, "-m", "emiff_cli", "replay", str(tiny_set.mcap), "--topics", *inputs, "--lock-step",
-                        DETECTIONS, "--rate", "1000", "--wait-subscribers", "120", "--lock-timeout", "120"],
-             ros_domain, tmp_path / "replay.log"),
-    ]
+    nodes = {"infra": start_node("infra", ros_domain, tmp_path / "infra.log",
+                                 {"checkpoint": ck, "preset": "tiny", "wire": WIRE, "zstd": True}),
+             "vehicle": start_node("vehicle", ros_domain, tmp_path / "vehicle.log", {"checkpoint": ck, "wait_ms": 60000.0})}
+    replay = Proc("replay", [sys.executable, "-m", "emiff_cli", "replay", str(tiny_set.mcap), "--topics", *inputs,
+                             "--lock-step", DETECTIONS, "--rate", "1000", "--wait-subscribers", "120",
+                             "--lock-timeout", "120"], ros_domain, tmp_path / "replay.log")
     try:
-        launcher = Launcher(procs)
-        codes = launcher.run()                      # ends when the replay has played every pair
-        assert launcher.first_exit == "replay" and exit_status(codes) == 0, codes
-        assert codes == {"infra": 0, "vehicle": 0, "replay": 0}  # SIGINT handled: clean exit 0
+        for name, proc in nodes.items():
+            wait_ready(proc, tmp_path / f"{name}.log")
+        bus.wait_writers([DETECTIONS, DIAGNOSTICS])         # our listener must not miss the first frame
+        launcher = Launcher([replay])
+        codes = launcher.run()                              # ends when the replay has played every pair
+        assert codes == {"replay": 0}
         dets = bus.wait_count(DETECTIONS, len(tiny_set.pairs), timeout_s=10)
         diags = bus.wait_count(DIAGNOSTICS, len(tiny_set.pairs), timeout_s=10, name="emiff_vehicle_node")
     finally:
+        node_codes = {name: stop(proc) for name, proc in nodes.items()}
         bus.close()
+    assert node_codes == {"infra": 0, "vehicle": 0}          # SIGINT handled: clean exit 0
     replay_log = (tmp_path / "replay.log").read_text()
     assert "lock_timeouts=0" in replay_log, replay_log[-2000:]
     want_stamps = [p.vehicle_stamp_us * 1000 for p in tiny_set.pairs]

@@ -13,7 +13,6 @@ With --json the LAST stdout line is the result object (NaN written as null).
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import math
 import sys
@@ -25,13 +24,6 @@ import numpy as np
 from emiff_core.data import DatasetError, load_pairs
 from emiff_core.evaluate import BUCKETS, PROTOCOLS, THRESHOLDS, EvalError, Evaluator
 from emiff_core.results import ResultsError, read_results
-
-# Extension points: other sources of result files, imported only when asked for.
-#   --checkpoint: helper "train"  emiff_core.infer.predict_split(checkpoint, root, split, split_file, out_dir, device)
-#   --mcap:       helper "nodes"  replay.record_results.mcap_to_results(mcap, out_dir)
-# Each returns the folder it wrote the result JSONs into.
-SOURCES = {"checkpoint": ("emiff_core.infer", "predict_split"), "mcap": ("replay.record_results", "mcap_to_results")}
-
 
 class _Exit(Exception):
     """A one-line failure with an exit code."""
@@ -50,6 +42,9 @@ def _parser() -> argparse.ArgumentParser:
     src.add_argument("--mcap", type=Path, help="recording of /vehicle/emiff/detections to score")
     p.add_argument("--out", type=Path, help="where --checkpoint/--mcap write result files (default: a new temp folder)")
     p.add_argument("--device", default="auto", help="torch device for --checkpoint (default auto)")
+    p.add_argument("--no-infra", action="store_true",
+                   help="--checkpoint: score the vehicle-only fallback (no infrastructure feature, AB 0)")
+    p.add_argument("--wire", default=None, help="--checkpoint: simulate the link (fp32, fp16, int8-per-tensor, ...)")
     p.add_argument("--data", type=Path, required=True, help="DAIR-V2X-C root (cooperative-vehicle-infrastructure/)")
     p.add_argument("--split", default="val", help="cooperative split: train/val/test/test_A or all (default val)")
     p.add_argument("--split-file", type=Path, help="split JSON (default: DATA/cooperative-split-data.json, else bundled)")
@@ -66,21 +61,14 @@ def _source_dir(args) -> Path:
     kind = "checkpoint" if args.checkpoint is not None else "mcap"
     if kind == "checkpoint" and args.async_k:
         raise _Exit("emiff eval --checkpoint: predict_split runs VIC-Sync pairs only; drop --async-k", 2)
-    module_name, func_name = SOURCES[kind]
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as e:
-        if e.name == module_name or module_name.startswith(f"{e.name}."):
-            raise _Exit(f"emiff eval --{kind}: {module_name} is not available yet (needs {module_name}.{func_name})", 2)
-        raise
-    func = getattr(module, func_name, None)
-    if func is None:
-        raise _Exit(f"emiff eval --{kind}: {module_name} has no {func_name}() yet", 2)
     out = args.out if args.out is not None else Path(tempfile.mkdtemp(prefix=f"emiff_eval_{kind}_"))
     print(f"writing result files to {out}")
     if kind == "checkpoint":
-        return Path(func(args.checkpoint, args.data, args.split, args.split_file, out, args.device))
-    return Path(func(args.mcap, out))
+        from emiff_core.infer import predict_split
+        return Path(predict_split(args.checkpoint, args.data, args.split, args.split_file, out, args.device,
+                                  wire=args.wire, no_infra=args.no_infra))
+    from replay.record_results import mcap_to_results
+    return Path(mcap_to_results(args.mcap, out))
 
 
 def score(pairs, results: dict, protocol: str) -> tuple[dict, Evaluator, int, int]:

@@ -3,8 +3,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
-import types
 
 import numpy as np
 import pytest
@@ -142,24 +140,16 @@ def test_cli_bad_result_file_is_one_line(dair, tmp_path, capsys):
     assert rc == 1 and "000010.json" in err and len(err.splitlines()) == 1
 
 
-def test_cli_missing_extension_module_exits_2(dair, monkeypatch, capsys):
-    monkeypatch.setitem(eval_cmd.SOURCES, "checkpoint", ("emiff_core.no_such_infer_module", "predict_split"))
-    rc = eval_cmd.main(["--checkpoint", "ck.pt", "--data", str(dair.root), "--split", "all"])
-    assert rc == 2 and "not available yet" in capsys.readouterr().err
-
-
 def test_cli_mcap_source_writes_then_scores(dair, tmp_path, monkeypatch, capsys):
     calls = []
 
-    def mcap_to_results(mcap, out_dir):     # stands in for helper "nodes"' replay.record_results
+    def mcap_to_results(mcap, out_dir):     # the CLI wiring only; tests/nodes reads real recordings
         calls.append((mcap, out_dir))
         _write_truth_results(dair, out_dir, ["000010", "000011"])
         return out_dir
 
-    fake = types.ModuleType("fake_record_results")
-    fake.mcap_to_results = mcap_to_results
-    monkeypatch.setitem(sys.modules, "fake_record_results", fake)
-    monkeypatch.setitem(eval_cmd.SOURCES, "mcap", ("fake_record_results", "mcap_to_results"))
+    import replay.record_results
+    monkeypatch.setattr(replay.record_results, "mcap_to_results", mcap_to_results)
     out = tmp_path / "from_mcap"
     rc = eval_cmd.main(["--mcap", "rec.mcap", "--out", str(out), "--data", str(dair.root), "--split", "all", "--json"])
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

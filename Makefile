@@ -5,7 +5,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test venv bench
+.PHONY: demo test venv
 venv: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml
@@ -19,5 +19,3 @@ demo: venv
 test: venv
 	$(BIN)/python -m pytest -q tests
 
-bench: venv
-	$(BIN)/python bench/run_all.py

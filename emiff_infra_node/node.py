@@ -20,7 +20,7 @@ from msg_codec.diagnostics import Level, diagnostic_array
 from msg_codec.errors import CodecError
 from msg_codec.feature_frame import frame_to_msg
 from msg_codec.sync import ExactTimeSync
-from replay.qos import DIAGNOSTICS, FEATURE, SENSOR_SUB
+from msg_codec.qos import DIAGNOSTICS, FEATURE, SENSOR_SUB
 
 NAME = "emiff_infra_node"
 FRAME_ID = "infrastructure_camera"

@@ -27,7 +27,7 @@ from msg_codec.errors import CodecError
 from msg_codec.feature_frame import msg_to_frame_bytes
 from msg_codec.markers import boxes_to_marker_array
 from msg_codec.sync import ExactTimeSync
-from replay.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_SUB
+from msg_codec.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_SUB
 
 NAME = "emiff_vehicle_node"
 FRAME_ID = "vehicle_lidar"

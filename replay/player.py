@@ -2,7 +2,7 @@
 
 Messages go out as the raw CDR bytes of the file (publisher.publish(bytes), spec/ros2_from_pypi.md §6),
 in file order (the converter's order: pairs in data_info order, each pair sorted by log time), at
-log-time spacing divided by --rate. Publishers are RELIABLE (replay/qos.py), and before the first
+log-time spacing divided by --rate. Publishers are RELIABLE (msg_codec/qos.py), and before the first
 message the player waits (up to --wait-subscribers) until every publisher has a matched reader, so no
 frame is lost to discovery. --lock-step TOPIC waits after each vehicle image for the response with that
 image's stamp (the vehicle node's detections), counting timeouts; the clock is paused while waiting.
@@ -99,7 +99,7 @@ class _LockStep:
     """Waits for the response (on `topic`) that carries a given stamp."""
 
     def __init__(self, node, topic: str, type_name: str):
-        from replay.qos import DETECTIONS
+        from msg_codec.qos import DETECTIONS
         self._cond = threading.Condition()
         self._stamps: deque[int | None] = deque()
         self.sub = node.create_subscription(msg_class(type_name), topic, self._on_msg, DETECTIONS)
@@ -141,7 +141,7 @@ class Player:
     def __init__(self, node, path: str, opts: PlayOptions, stop: threading.Event):
         from replay.convert import METADATA_PAIRS
         from replay.mcap_io import read_metadata
-        from replay.qos import CLOCK, REPLAY_PUB
+        from msg_codec.qos import CLOCK, REPLAY_PUB
         self.node, self.path, self.opts, self.stop = node, path, opts, stop
         self.summary = read_summary(path)
         types = self.summary.topic_types()

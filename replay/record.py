@@ -2,7 +2,7 @@
 
 Types come from the ROS graph (the recorder waits until each topic has a publisher), schema text from
 msg_codec.schema. Subscriptions are raw (exact wire bytes, STYLE.md), with the publishers' reliability and
-durability (replay/qos.py). log_time = the message's stamp (header.stamp, or the first marker's for a
+durability (msg_codec/qos.py). log_time = the message's stamp (header.stamp, or the first marker's for a
 MarkerArray, read from a deserialised copy) else the receive time; publish_time = receive time.
 The file is finalised on Ctrl-C/SIGTERM too: a recorder keeps what it got (OUT.partial, then rename).
 
@@ -55,7 +55,7 @@ class Recorder:
 
     def __init__(self, node, writer: McapWriter, topics: list[str], discover_timeout_s: float = 10.0,
                  depth: int = 100, stop: threading.Event | None = None):
-        from replay.qos import matching_subscription_qos
+        from msg_codec.qos import matching_subscription_qos
         self.writer = writer
         self.counts: Counter[str] = Counter()
         self._lock = threading.Lock()  # a multi-threaded executor may run two callbacks at once

@@ -32,7 +32,7 @@ class _Tool:
     """Subscribe to one topic (type from the graph, publishers' QoS) and count/stop as asked."""
 
     def __init__(self, node, topic: str, count: int | None, duration_s: float | None, discover_s: float, raw: bool):
-        from replay.qos import matching_subscription_qos
+        from msg_codec.qos import matching_subscription_qos
         from replay.record import discover_types
         self.node, self.topic, self.count, self.duration_s = node, topic, count, duration_s
         self.type_name = discover_types(node, [topic], discover_s)[topic]

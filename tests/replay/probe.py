@@ -65,7 +65,7 @@ def _respond(node, a, stop) -> None:
     from visualization_msgs.msg import MarkerArray
     from msg_codec.camera import stamp_to_ns
     from msg_codec.markers import boxes_to_marker_array
-    from replay.qos import DETECTIONS, SENSOR_SUB
+    from msg_codec.qos import DETECTIONS, SENSOR_SUB
     pub = node.create_publisher(MarkerArray, "/vehicle/emiff/detections", DETECTIONS)
     log = open(a.out, "w")
 
@@ -98,7 +98,7 @@ def _pub(node, a, stop) -> None:
     from sensor_msgs.msg import CompressedImage
     from visualization_msgs.msg import MarkerArray
     from msg_codec.markers import boxes_to_marker_array
-    from replay.qos import DETECTIONS, REPLAY_PUB
+    from msg_codec.qos import DETECTIONS, REPLAY_PUB
     img_pub = node.create_publisher(CompressedImage, "/probe/image", REPLAY_PUB)
     box_pub = node.create_publisher(MarkerArray, "/probe/boxes", DETECTIONS)
     boxes = boxes_to_marker_array(np.array(PUB_BOXES), np.array(PUB_SCORES), 42_000_000_123)

@@ -1,5 +1,8 @@
 """Named QoS profiles of the project (STYLE.md §9: QoS profiles are named constants).
 
+They live in msg_codec, the package both sides of the link and the replay share (ARCHITECTURE.md §2), so the
+nodes need not import replay; this is the one msg_codec module that imports rclpy (rclpy.qos only).
+
 Replay publishers are RELIABLE: a RELIABLE writer matches both RELIABLE and BEST_EFFORT readers, and with
 the big-SHM Fast DDS profile it delivered every 6 MB frame at 10-30 Hz (spec/ros2_from_pypi.md §3).
 Node inputs are RELIABLE too, so a lock-step replay (ARCHITECTURE.md §1: online AP == offline AP) never

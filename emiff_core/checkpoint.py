@@ -67,6 +67,36 @@ def load_checkpoint(path=None, map_location="cpu") -> tuple[ModelConfig, dict, d
     return cfg, state, blob.get("extra", {})
 
 
+def load_half_checkpoint(half_cls, checkpoint=None, preset: str = "", device: str = "cpu"):
+    """Checkpoint (None = the shipped one) -> (cfg, half_cls(cfg) with its weights, eval mode, on `device`).
+
+    For the two nodes, which each load one half of one training checkpoint (model/detector.py load_half).
+    `preset` '' accepts the checkpoint's; otherwise it must match it, so that a wrong preset is one clear
+    error and not a shape mismatch deep in load_state_dict. Every failure is one-line CheckpointError that
+    names the parameter (checkpoint, preset, device).
+    """
+    from emiff_core.device import pick_device
+    from emiff_core.model.detector import load_half
+    name = checkpoint or "shipped default"
+    try:
+        cfg, state, _ = load_checkpoint(checkpoint or None)
+    except CheckpointError as e:
+        raise CheckpointError(f"parameter checkpoint: {e}") from None
+    if preset and preset != cfg.preset:
+        raise CheckpointError(f"parameter preset {preset!r} does not match the checkpoint's preset {cfg.preset!r} "
+                              f"({name}); pass preset:={cfg.preset} or another checkpoint")
+    try:
+        dev = pick_device(device)
+    except ValueError as e:
+        raise CheckpointError(f"parameter device {device!r}: {e}") from None
+    try:
+        half = half_cls(cfg)
+        load_half(half, state)
+    except (ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{half_cls.__name__} from {name}: {e}") from None
+    return cfg, half.to(dev).eval()
+
+
 def export_checkpoint(src, dst, half: bool = True) -> Path:
     """A training checkpoint -> a shipped one: model and config only (optimizer dropped), fp16 storage by
     default; `extra` keeps where it came from (step, args) so the file documents itself."""

@@ -12,27 +12,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from emiff_core.checkpoint import load_checkpoint
+from emiff_core.checkpoint import CheckpointError, load_half_checkpoint
 from emiff_core.data.pipeline import prepare_image
 from emiff_core.model.config import ModelConfig
-from emiff_core.model.detector import WIRES, load_half
+from emiff_core.model.detector import WIRES
 from emiff_core.model.infra_half import InfraHalf
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE, FeatureFrame, encode_frame, frame_format
 
 
 class SetupError(ValueError):
     """A node parameter that cannot work (checkpoint, preset, device, wire); one line, names the parameter."""
-
-
-def device_of(device: str) -> torch.device:
-    """The `device` parameter as a torch device, or one clear SetupError."""
-    try:
-        dev = torch.device(device)
-    except RuntimeError as e:
-        raise SetupError(f"parameter device {device!r}: {e}") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise SetupError(f"parameter device {device!r}: CUDA is not available on this machine")
-    return dev
 
 
 @dataclass(frozen=True)
@@ -54,24 +43,12 @@ def parse_wire(wire: str, zstd: bool) -> WireSetting:
     return WireSetting(dtype, quant or None, bool(zstd))
 
 
-def load_model(checkpoint: str, preset: str, device: str, half_cls=InfraHalf) -> tuple[ModelConfig, torch.nn.Module]:
-    """Checkpoint ('' = the shipped one) -> (cfg, half in eval mode on device). `preset` '' accepts the
-    checkpoint's; otherwise it must match it (one clear error, not a shape mismatch deep in load_state_dict)."""
-    from emiff_core.checkpoint import CheckpointError
+def load_model(checkpoint: str, preset: str, device: str) -> tuple[ModelConfig, InfraHalf]:
+    """Checkpoint ('' = the shipped one) -> (cfg, InfraHalf in eval mode on device); preset '' = the checkpoint's."""
     try:
-        cfg, state, _ = load_checkpoint(checkpoint or None)
+        return load_half_checkpoint(InfraHalf, checkpoint, preset, device)
     except CheckpointError as e:
-        raise SetupError(f"parameter checkpoint: {e}") from None
-    if preset and preset != cfg.preset:
-        raise SetupError(f"parameter preset {preset!r} does not match the checkpoint's preset {cfg.preset!r} "
-                         f"({checkpoint or 'shipped default'}); pass preset:={cfg.preset} or another checkpoint")
-    dev = device_of(device)
-    try:
-        half = half_cls(cfg)
-        load_half(half, state)
-    except (ValueError, RuntimeError) as e:
-        raise SetupError(f"{half_cls.__name__} from {checkpoint or 'shipped default'}: {e}") from None
-    return cfg, half.to(dev).eval()
+        raise SetupError(str(e)) from None
 
 
 @dataclass(frozen=True)

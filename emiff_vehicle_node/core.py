@@ -14,11 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from emiff_core.checkpoint import CheckpointError, load_checkpoint
+from emiff_core.checkpoint import CheckpointError, load_half_checkpoint
 from emiff_core.data.pipeline import keep_ratio_size, padded_size, prepare_image
 from emiff_core.model.config import ModelConfig
 from emiff_core.model.detections import Detections
-from emiff_core.model.detector import load_half
 from emiff_core.model.vehicle_half import VehicleHalf
 from emiff_core.model.views import ViewBatch
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE, Limits, decode_frame
@@ -28,37 +27,16 @@ class SetupError(ValueError):
     """A node parameter that cannot work (checkpoint, preset, device); one line, names the parameter."""
 
 
-def device_of(device: str) -> torch.device:
-    """The `device` parameter as a torch device, or one clear SetupError."""
-    try:
-        dev = torch.device(device)
-    except RuntimeError as e:
-        raise SetupError(f"parameter device {device!r}: {e}") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise SetupError(f"parameter device {device!r}: CUDA is not available on this machine")
-    return dev
-
-
 class FeatureMismatch(ValueError):
     """A well-formed feature frame that this model cannot use (shape or padding of another preset)."""
 
 
 def load_model(checkpoint: str, preset: str, device: str) -> tuple[ModelConfig, VehicleHalf]:
-    """Checkpoint ('' = shipped) -> (cfg, VehicleHalf in eval mode). preset '' accepts the checkpoint's."""
+    """Checkpoint ('' = the shipped one) -> (cfg, VehicleHalf in eval mode on device); preset '' = the checkpoint's."""
     try:
-        cfg, state, _ = load_checkpoint(checkpoint or None)
+        return load_half_checkpoint(VehicleHalf, checkpoint, preset, device)
     except CheckpointError as e:
-        raise SetupError(f"parameter checkpoint: {e}") from None
-    if preset and preset != cfg.preset:
-        raise SetupError(f"parameter preset {preset!r} does not match the checkpoint's preset {cfg.preset!r} "
-                         f"({checkpoint or 'shipped default'}); pass preset:={cfg.preset} or another checkpoint")
-    dev = device_of(device)
-    try:
-        half = VehicleHalf(cfg)
-        load_half(half, state)
-    except (ValueError, RuntimeError) as e:
-        raise SetupError(f"VehicleHalf from {checkpoint or 'shipped default'}: {e}") from None
-    return cfg, half.to(dev).eval()
+        raise SetupError(str(e)) from None
 
 
 def extrinsic(T_world_cam: np.ndarray, T_world_vehicle_lidar: np.ndarray) -> np.ndarray:

@@ -26,20 +26,12 @@ from eval_reference import reference_raw_ap  # noqa: E402
 
 from emiff_core.evaluate import BUCKETS, THRESHOLDS, VIEWS, Evaluator  # noqa: E402
 from emiff_core.geometry.boxes import corners_dair, corners_mmdet3d  # noqa: E402
-from emiff_core.geometry.transforms import make_T, transform_points  # noqa: E402
-
-
-def _rot(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
-    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    return Rz @ Ry @ Rx
+from emiff_core.geometry.transforms import make_T, rotation_zyx, transform_points  # noqa: E402
 
 
 def synthetic_frame(rng: np.random.Generator, n_gt: int = 20, n_fp: int = 12) -> dict:
     """One frame in the reference's dict form (see bench/eval_reference.py)."""
-    T = make_T(_rot(*rng.normal(0, 0.01, 2), rng.uniform(-np.pi, np.pi)),
+    T = make_T(rotation_zyx(rng.uniform(-np.pi, np.pi), *rng.normal(0, 0.01, 2)),
                [rng.uniform(2000, 3000), rng.uniform(1000, 2000), rng.uniform(10, 30)])
     G = int(rng.integers(max(n_gt - 8, 0), n_gt + 9))
     gt = np.stack([rng.uniform(-10, 110, G), rng.uniform(-45, 45, G), rng.normal(-1.0, 0.6, G),

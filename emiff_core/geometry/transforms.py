@@ -85,3 +85,12 @@ def project(K: np.ndarray, T_cam_src: np.ndarray, pts: np.ndarray) -> tuple[np.n
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = uvw[:, :2] / uvw[:, 2:3]
     return uv, depth
+
+
+def rotation_zyx(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """Rz(yaw) · Ry(pitch) · Rx(roll), radians: the usual vehicle yaw-pitch-roll convention."""
+    cz, sz, cy, sy, cx, sx = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    return Rz @ Ry @ Rx

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from emiff_core.geometry.boxes import corners_dair
+from emiff_core.geometry.transforms import rotation_zyx
 
 PAIRS = [("000012", "000205"), ("000010", "000100"), ("000011", "000101")]   # coop data_info order
 ASYNC_ONLY_INFRA = ("000099", "000204")
@@ -50,14 +51,6 @@ class Truth:
     boxes: dict = field(default_factory=dict)                  # vehicle id -> (N,7) in vehicle_lidar
     types: dict = field(default_factory=dict)                  # vehicle id -> kept type strings
     corners_world: dict = field(default_factory=dict)          # vehicle id -> (N,8,3) as written
-
-
-def rot_zyx(yaw: float, pitch: float, roll: float) -> np.ndarray:
-    cz, sz, cy, sy, cx, sx = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
-    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    return Rz @ Ry @ Rx
 
 
 # lidar (x fwd, y left, z up) -> camera optical (x right, y down, z forward)
@@ -100,11 +93,11 @@ def _K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
 
 def _write_vehicle(root: Path, truth: Truth, n: int, vid: str) -> dict:
     side = root / "vehicle-side"
-    R_nw = _r4(rot_zyx(-2.6 + 0.1 * n, 0.01, -0.005))
+    R_nw = _r4(rotation_zyx(-2.6 + 0.1 * n, 0.01, -0.005))
     t_nw = np.array([2636.19 + 3.0 * n, 1745.02 - 2.0 * n, 21.44])
-    R_ln = _r4(rot_zyx(0.02, -0.01, 0.003 * n))
+    R_ln = _r4(rotation_zyx(0.02, -0.01, 0.003 * n))
     t_ln = np.array([0.5, -0.1, 1.6])
-    R_lc = _r4(_LIDAR_TO_OPTICAL @ rot_zyx(0.01 * n, 0.02, 0.0))
+    R_lc = _r4(_LIDAR_TO_OPTICAL @ rotation_zyx(0.01 * n, 0.02, 0.0))
     t_lc = np.array([0.05, -0.3, -0.2])
     K = _K(2183.4, 2329.3, 940.6 + n, 567.6)
     truth.novatel_to_world[vid], truth.lidar_to_novatel[vid], truth.lidar_to_camera[vid] = \
@@ -143,10 +136,10 @@ _INFRA = {
 def _write_infra(root: Path, truth: Truth, n: int, iid: str) -> dict:
     side = root / "infrastructure-side"
     rel_err, delta, stamp = _INFRA[iid]
-    R_vw = _r4(rot_zyx(2.1 + 0.05 * n, 0.0, 0.0))
+    R_vw = _r4(rotation_zyx(2.1 + 0.05 * n, 0.0, 0.0))
     t_vw = np.array([2660.0 + n, 1730.0, 19.5])
     # camera on a pole, pitched down about 0.3 rad, looking along the virtual LiDAR's +x
-    R_vc = _r4(_LIDAR_TO_OPTICAL @ rot_zyx(0.05 * n, 0.3, 0.0).T)
+    R_vc = _r4(_LIDAR_TO_OPTICAL @ rotation_zyx(0.05 * n, 0.3, 0.0).T)
     t_vc = np.array([-0.2, 1.5, 0.4])
     K = _K(2100.0 + 10 * n, 2300.0, 960.0, 540.0)
     truth.virtuallidar_to_world[iid], truth.virtuallidar_to_camera[iid] = (R_vw, t_vw), (R_vc, t_vc)

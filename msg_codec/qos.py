@@ -13,29 +13,18 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-# /vehicle/*, /infrastructure/camera/*, /ground_truth/boxes as published by `emiff replay`.
-REPLAY_PUB = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                        reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+def reliable(depth: int = 10) -> QoSProfile:
+    """RELIABLE, VOLATILE, keep the last `depth`: every named profile below is one of these."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
-# Camera, camera_info and pose subscriptions of the two nodes.
-SENSOR_SUB = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                        reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
-# /infrastructure/emiff/feature: small frames (tens of KB), every one counts for the fused result.
-FEATURE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
-
-# /vehicle/emiff/detections (one array per vehicle frame; replay --lock-step waits on it).
-DETECTIONS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                        reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
-
-# /diagnostics.
-DIAGNOSTICS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                         reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
-
-# /clock: rclpy's TimeSource subscribes BEST_EFFORT depth 1; a RELIABLE writer matches it as well.
-CLOCK = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                   reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+REPLAY_PUB = reliable()     # /vehicle/*, /infrastructure/camera/*, /ground_truth/boxes as `emiff replay` publishes them
+SENSOR_SUB = reliable()     # camera, camera_info and pose subscriptions of the two nodes
+FEATURE = reliable()        # /infrastructure/emiff/feature: small frames, every one counts for the fused result
+DETECTIONS = reliable()     # /vehicle/emiff/detections: one array per vehicle frame; replay --lock-step waits on it
+DIAGNOSTICS = reliable()    # /diagnostics
+CLOCK = reliable(depth=1)   # /clock: rclpy's TimeSource reads BEST_EFFORT depth 1; a RELIABLE writer matches it
 
 
 def matching_subscription_qos(publisher_qos: list[QoSProfile], depth: int = 100) -> QoSProfile:

@@ -2,6 +2,7 @@
 synthetic train split, scored on the synthetic val split with the DAIR-V2X protocol (AP at IoU 0.5).
 
     python bench/results_table.py --data data/synth --out runs/table --epochs 2
+    python bench/results_table.py --data SMALL --variants veh_only --max-steps 2     # smoke test of the script
 
 Each variant trains into OUT/<variant>; a run that was stopped (Ctrl-C saves OUT/<variant>/last.pt) or
 finished is resumed, so the table can be made in pieces: run the same command again. The `emiff` row is
@@ -33,6 +34,8 @@ def train(variant: str, a) -> Path:
                 "--seed", "0", "--log-every", "50")
     if a.threads:
         cmd += ["--threads", str(a.threads)]
+    if a.max_steps:
+        cmd += ["--max-steps", str(a.max_steps)]
     if (out / "last.pt").exists():
         cmd.append("--resume")
     print("+", " ".join(cmd[2:]), flush=True)
@@ -68,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epochs", type=int, default=2, help="training budget per variant (passes over train)")
     p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=0, help="stop each run at this step (a smoke test of the script)")
     p.add_argument("--shipped", type=Path, help="also score this checkpoint (no training)")
     a = p.parse_args(argv)
     rows: list[tuple[str, dict]] = []

@@ -93,6 +93,8 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"variant {self.variant!r}: expected one of {', '.join(VARIANTS)}")
+        if not -1 <= self.frozen_stages <= 4:
+            raise ValueError(f"frozen_stages {self.frozen_stages}: expected -1 (nothing) to 4 (all stages)")
         if self.depth not in (18, 34, 50, 101):
             raise ValueError(f"depth {self.depth}: expected 18, 34, 50 or 101")
         if self.channels % self.ccr:
@@ -124,7 +126,8 @@ PRESETS: dict[str, dict] = {
     # batch-2 training step on 2 idle cores (62x72: ~1.8 s). `emiff model --preset lite` prints the MACs.
     # The backbones train from scratch here (no ImageNet weights are downloaded), so nothing is frozen and
     # the backbone BNs train (frozen_stages=-1, norm_eval=False); the paper freezes a pretrained stem (§2).
-    "lite": dict(depth=18, frozen_stages=-1, norm_eval=False, channels=32, image_size=(320, 180), train_scales=((304, 171), (336, 189)),
+    "lite": dict(depth=18, frozen_stages=-1, norm_eval=False, channels=32,
+                 image_size=(320, 180), train_scales=((304, 171), (336, 189)),
                  n_voxels=(93, 108, 4), neck_channels=32, ccm_mid_channels=32, ccr=32),
     # Seconds per step: tests and CI. About 2 GMACs a frame. Its 3 m cells are too coarse for most cars to
     # get a positive anchor; tests that need positives place the box on an anchor.

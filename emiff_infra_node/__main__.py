@@ -5,29 +5,14 @@ import sys
 
 
 def main(args: list[str] | None = None) -> int:
-    """ros2/examples style: init (after the SHM profile), spin, tear down in finally; SIGINT/SIGTERM -> 0."""
-    from msg_codec.ros_env import use_shm_profile
-    use_shm_profile()  # before rclpy.init: Fast DDS reads it when the participant is made (spec/ros2_from_pypi.md §3)
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
+    """Init (after the SHM profile), spin one thread, tear down; SIGINT/SIGTERM -> 0, a bad parameter -> 2."""
+    from msg_codec.ros_env import run_node
 
+    def make_node():
+        from emiff_infra_node.node import InfraNode  # torch and rclpy load here, after the profile is set
+        return InfraNode()
     from emiff_infra_node.core import SetupError
-    from emiff_infra_node.node import InfraNode
-    rclpy.init(args=sys.argv if args is None else args)
-    node = None
-    try:
-        node = InfraNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except SetupError as e:
-        print(f"emiff_infra_node: {e}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node("emiff_infra_node", make_node, SetupError, args)
 
 
 if __name__ == "__main__":

@@ -5,31 +5,16 @@ import sys
 
 
 def main(args: list[str] | None = None) -> int:
-    """ros2/examples style: init (after the SHM profile), spin, tear down in finally; SIGINT/SIGTERM -> 0.
+    """Init (after the SHM profile), spin, tear down; SIGINT/SIGTERM -> 0, a bad parameter -> 2.
 
     Two executor threads: the model runs in its own callback group while subscriptions keep being served."""
-    from msg_codec.ros_env import use_shm_profile
-    use_shm_profile()  # before rclpy.init: Fast DDS reads it when the participant is made (spec/ros2_from_pypi.md §3)
-    import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from msg_codec.ros_env import run_node
 
+    def make_node():
+        from emiff_vehicle_node.node import VehicleNode  # torch and rclpy load here, after the profile is set
+        return VehicleNode()
     from emiff_vehicle_node.core import SetupError
-    from emiff_vehicle_node.node import VehicleNode
-    rclpy.init(args=sys.argv if args is None else args)
-    node = None
-    try:
-        node = VehicleNode()
-        rclpy.spin(node, executor=MultiThreadedExecutor(num_threads=2))
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except SetupError as e:
-        print(f"emiff_vehicle_node: {e}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node("emiff_vehicle_node", make_node, SetupError, args, threads=2)
 
 
 if __name__ == "__main__":

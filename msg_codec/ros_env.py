@@ -30,3 +30,29 @@ def ros_env(domain_id: int | None = None, log_dir: str | os.PathLike | None = No
         env["ROS_LOG_DIR"] = str(log_dir)
     env["PYTHONUNBUFFERED"] = "1"
     return env
+
+
+def run_node(name: str, make_node, setup_error: type[Exception], args: list[str] | None = None,
+             threads: int = 1) -> int:
+    """ros2/examples style main of a node process: the SHM profile, init, spin (`threads` > 1: a
+    MultiThreadedExecutor), tear down in finally. SIGINT/SIGTERM -> 0; a `setup_error` (a bad parameter)
+    -> its one line on stderr and 2. rclpy is imported here, after the profile is set."""
+    import sys
+    use_shm_profile()  # before rclpy.init: Fast DDS reads it when the participant is made (spec/ros2_from_pypi.md §3)
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    rclpy.init(args=sys.argv if args is None else args)
+    node = None
+    try:
+        node = make_node()
+        rclpy.spin(node, executor=MultiThreadedExecutor(num_threads=threads) if threads > 1 else None)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except setup_error as e:
+        print(f"{name}: {e}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

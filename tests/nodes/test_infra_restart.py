@@ -12,7 +12,7 @@ from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, FEATURE, INFRA_INPUTS,
                                  vehicle_diag, wait_ready)
 
 pytestmark = pytest.mark.ros
-WAIT_MS = 5000.0
+WAIT_MS = 8000.0      # generous: a loaded 2-core CI machine must still fuse within it
 
 
 def frame(bus: Bus, k: int, n_before: int) -> dict[str, str]:

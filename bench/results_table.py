@@ -1,7 +1,7 @@
 """The README's results table: every variant of the lite preset trained with the same budget on the
 synthetic train split, scored on the synthetic val split with the DAIR-V2X protocol (AP at IoU 0.5).
 
-    python bench/results_table.py --data data/synth --out runs/table --epochs 2
+    python bench/results_table.py --data data/synth --out runs/table --epochs 3
     python bench/results_table.py --data SMALL --variants veh_only --max-steps 2     # smoke test of the script
 
 Each variant trains into OUT/<variant>; a run that was stopped (Ctrl-C saves OUT/<variant>/last.pt) or
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", type=Path, default=Path("data/synth"))
     p.add_argument("--out", type=Path, default=Path("runs/table"))
-    p.add_argument("--epochs", type=int, default=2, help="training budget per variant (passes over train)")
+    p.add_argument("--epochs", type=int, default=3, help="training budget per variant (passes over train)")
     p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=0, help="stop each run at this step (a smoke test of the script)")

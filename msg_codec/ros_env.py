@@ -56,3 +56,19 @@ def run_node(name: str, make_node, setup_error: type[Exception], args: list[str]
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def init_tool():
+    """Init rclpy for a command-line tool (replay, record, topic): the SHM profile first, then our own
+    SIGINT/SIGTERM handlers, which set the returned threading.Event so the tool can finish its file and
+    exit 0 (rclpy's handlers would raise inside a callback instead)."""
+    import signal
+    import threading
+    use_shm_profile()  # before rclpy.init: Fast DDS reads the profile when the participant is made
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
+    return stop

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 import time
@@ -337,15 +336,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, McapIOError) as e:
         print(f"emiff replay: {e}", file=sys.stderr)
         return 2
-    from msg_codec.ros_env import use_shm_profile
-    use_shm_profile()  # before rclpy.init: Fast DDS reads the profile when the participant is made
+    from msg_codec.ros_env import init_tool
+    stop = init_tool()  # SIGINT/SIGTERM set `stop`: exit 0
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)  # our handlers: exit 0 on SIGINT/SIGTERM
     node = rclpy.create_node("emiff_replay")
     executor = SingleThreadedExecutor()
     executor.add_node(node)

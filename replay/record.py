@@ -12,7 +12,6 @@ Library use (the demo records inputs, features, detections and GT into one MCAP)
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 import time
@@ -134,14 +133,9 @@ def main(argv: list[str] | None = None) -> int:
         if v is not None and v <= 0:
             print(f"emiff record: {name} {v}: expected a positive number", file=sys.stderr)
             return 2
-    from msg_codec.ros_env import use_shm_profile
-    use_shm_profile()  # before rclpy.init (spec/ros2_from_pypi.md §3)
+    from msg_codec.ros_env import init_tool
+    stop = init_tool()  # SIGINT/SIGTERM set `stop`: finalise the file, exit 0
     import rclpy
-    from rclpy.signals import SignalHandlerOptions
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())  # finalise the file, exit 0
-    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     args_meta = {"topics": " ".join(a.topics), "duration": str(a.duration or ""), "count": str(a.count or ""),
                  "count_topic": a.count_topic or ""}
     try:

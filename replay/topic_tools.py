@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
 import threading
 import time
@@ -221,15 +220,11 @@ def main(argv: list[str] | None = None) -> int:
         if v is not None and v <= 0:
             print(f"emiff topic {a.cmd}: --{name} {v}: expected a positive number", file=sys.stderr)
             return 2
-    from msg_codec.ros_env import use_shm_profile
-    use_shm_profile()  # before rclpy.init (spec/ros2_from_pypi.md §3)
+    from msg_codec.ros_env import init_tool
+    stop = init_tool()
     import rclpy
-    from rclpy.signals import SignalHandlerOptions
+
     from replay.record import RecordError
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("emiff_topic")
     try:
         if a.cmd == "list":

@@ -9,7 +9,7 @@ def main(args: list[str] | None = None) -> int:
     from msg_codec.ros_env import run_node
 
     def make_node():
-        from emiff_infra_node.node import InfraNode  # torch and rclpy load here, after the profile is set
+        from emiff_infra_node.node import InfraNode  # the ROS node class, imported after rclpy.init
         return InfraNode()
     from emiff_infra_node.core import SetupError
     return run_node("emiff_infra_node", make_node, SetupError, args)

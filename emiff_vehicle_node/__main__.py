@@ -11,7 +11,7 @@ def main(args: list[str] | None = None) -> int:
     from msg_codec.ros_env import run_node
 
     def make_node():
-        from emiff_vehicle_node.node import VehicleNode  # torch and rclpy load here, after the profile is set
+        from emiff_vehicle_node.node import VehicleNode  # the ROS node class, imported after rclpy.init
         return VehicleNode()
     from emiff_vehicle_node.core import SetupError
     return run_node("emiff_vehicle_node", make_node, SetupError, args, threads=2)

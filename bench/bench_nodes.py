@@ -3,13 +3,20 @@
     .venv/bin/python bench/bench_nodes.py [--preset lite] [--pairs 8] [--checkpoint CK] [--data ROOT]
 
 Frames go one at a time (the next pair is published when the previous detections arrived), so each number
-is one frame's own cost, not queueing. Reported:
-  - per node, the share of callback time spent outside the model call (target < 5 %): infrastructure =
+is one frame's own cost, not queueing. Two phases of --pairs pairs each, the same two node processes:
+  1. each node on its own: the infrastructure pair is published, its feature awaited, then the vehicle pair,
+     so the two nodes never compute at once (as on their two machines: roadside unit, car);
+  2. as a pipeline: both sides of a pair published together; the vehicle node decodes its image while the
+     infrastructure node computes, then waits for the feature (both share this machine's cores).
+Reported:
+  - per node and phase, the share of callback time spent outside the model call (target < 5 %): infrastructure =
     (callback time - model time) / callback time over all frames; vehicle = the same, with its io callbacks
-    (subscriptions, pairing timer) added to the callback time;
-  - end-to-end latency: vehicle image published -> detections received in this process (it includes the
-    infrastructure node's work, since the vehicle waits for the frame's own feature), p50 / p95;
+    (subscriptions, pairing timer) added to the callback time; split into the JPEG decode of the camera
+    image (cv2.imdecode, a fixed cost per image size) and the rest (resize/normalise, codec, ROS);
+  - end-to-end latency: vehicle image published -> detections received in this process, p50 / p95; in phase 2
+    it includes the infrastructure node's work, since the vehicle waits for the frame's own feature;
   - the nodes' stage latencies from /diagnostics.
+The first frame of each phase is left out (one-off initialisation in phase 1).
 Without --checkpoint a randomly initialised checkpoint of the preset is used (timing does not depend on
 the weights; its classifier is spread out so that NMS sees boxes). Without --data, synthetic pairs at the
 default 960x540 are generated into a temporary folder.
@@ -51,69 +58,79 @@ def pct(v) -> str:
     return f"{np.percentile(v, 50):8.1f} {np.percentile(v, 95):8.1f}"
 
 
+PHASES = ("each node on its own", "as a pipeline")
+
+
 def run(a, work: Path) -> None:
     from replay.convert import convert
     from replay.synthetic.cli import generate
-    root = a.data
+    root, n = a.data, 2 * a.pairs
     if root is None:
         root = work / "dair"
-        generate(root, a.pairs, seed=3, frames_per_scene=a.pairs, workers=2, progress=None)
-    convert(root, work / "pairs.mcap", split="all", limit=a.pairs, progress=False)
+        generate(root, n, seed=3, frames_per_scene=n, workers=2, progress=None)
+    convert(root, work / "pairs.mcap", split="all", limit=n, progress=False)
     ck = a.checkpoint or make_checkpoint(a.preset, work / f"{a.preset}.pt")
     env = ros_env(domain_id=a.domain, log_dir=work)
     bus = Bus(env, work / "pairs.mcap")
+    if len(bus.pairs) < n:
+        raise SystemExit(f"{root}: {len(bus.pairs)} pairs, the two phases need {n} (2 x --pairs)")
     logs = {k: work / f"{k}.log" for k in ("infra", "vehicle")}
     nodes = {"infra": start_node("infra", env, logs["infra"], {"checkpoint": ck, "wire": a.wire}),
              "vehicle": start_node("vehicle", env, logs["vehicle"], {"checkpoint": ck, "wait_ms": 60000.0})}
     e2e = []
     try:
         for k, p in nodes.items():
-            wait_ready(p, logs[k], 300)
+            wait_ready(p, logs[k], 600)
         bus.wait_matched(VEHICLE_INPUTS + INFRA_INPUTS)
-        for k in range(len(bus.pairs)):
+        for k in range(n):
             bus.publish_pair(k, sides=("infrastructure",))
+            if k < a.pairs:   # phase 1: the feature is out before the vehicle frame comes
+                bus.wait_count(DIAGNOSTICS, k + 1, timeout_s=600, name="emiff_infra_node")
             t0 = time.time_ns()
             bus.publish_pair(k, sides=("vehicle",))
-            r = bus.wait_count(DETECTIONS, k + 1, timeout_s=300)[-1]
+            r = bus.wait_count(DETECTIONS, k + 1, timeout_s=600)[-1]
             e2e.append((r.recv_ns - t0) / 1e6)
-        bus.wait_count(DIAGNOSTICS, len(bus.pairs), 30, name="emiff_vehicle_node")
+        bus.wait_count(DIAGNOSTICS, n, 30, name="emiff_vehicle_node")
     finally:
         codes = {k: stop(p) for k, p in nodes.items()}
         bus.close()
-    report(bus, e2e, a, codes)
+    print(f"preset {a.preset}, wire {a.wire}, {a.pairs - 1} frames timed per phase, exit codes {codes}")
+    report(bus, e2e, a.pairs)
 
 
-def report(bus: Bus, e2e: list[float], a, codes) -> None:
+def report(bus: Bus, e2e: list[float], m: int) -> None:
     got = bus.got[DIAGNOSTICS]
-    v = [diagnostic_values(r.msg, "emiff_vehicle_node") for r in got]
-    i = [diagnostic_values(r.msg, "emiff_infra_node") for r in got]
-    v, i = [d for d in v if d], [d for d in i if d]
-    skip = 1 if len(v) > 2 else 0          # the first frame of a fresh process includes one-off initialisation
-    v, i, e2e = v[skip:], i[skip:], e2e[skip:]
+    v_all = [d for d in (diagnostic_values(r.msg, "emiff_vehicle_node") for r in got) if d]
+    i_all = [d for d in (diagnostic_values(r.msg, "emiff_infra_node") for r in got) if d]
     f = lambda ds, k: [float(d[k]) for d in ds]  # noqa: E731
-    io_s = float(v[-1]["io_s"]) if v else 0.0    # cumulative over the run (all frames, incl. the first)
-    n_all = len(v) + skip
-    v_cb, v_model = sum(f(v, "frame_ms")) + 1e3 * io_s * len(v) / n_all, sum(f(v, "model_ms"))
-    i_cb, i_model = sum(f(i, "frame_ms")), sum(f(i, "model_ms"))
-    print(f"preset {a.preset}, wire {a.wire}, {len(e2e)} frames timed (first frame dropped), exit codes {codes}")
-    print("| node | callback ms/frame | model ms/frame | outside the model |")
-    print("|---|---|---|---|")
-    for name, cb, model, n in (("infrastructure", i_cb, i_model, len(i)), ("vehicle", v_cb, v_model, len(v))):
-        print(f"| {name} | {cb / n:.1f} | {model / n:.1f} | {100 * (cb - model) / cb:.2f} % |")
-    print("\nlatency ms                       p50      p95")
-    print(f"end to end (publish -> dets) {pct(e2e)}")
-    for name, ds, keys in (("infra", i, ("prepare_ms", "model_ms", "encode_ms", "frame_ms")),
-                           ("vehicle", v, ("prepare_ms", "model_ms", "frame_ms", "waited_ms"))):
-        for k in keys:
-            print(f"  {name + '.' + k:<27}{pct(f(ds, k))}")
-    print(f"feature: {v[-1]['feature_payload_bytes']} B payload, {v[-1]['feature_frame_bytes']} B frame; "
-          f"fused {sum(d['fused'] == '1' for d in v)}/{len(v)}")
+    io_s = f(v_all, "io_s")                        # cumulative seconds in the vehicle node's io callbacks
+    for ph, name in enumerate(PHASES):
+        sl = slice(ph * m + 1, (ph + 1) * m)       # the phase's frames less its first
+        v, i, lat = v_all[sl], i_all[sl], e2e[sl]
+        io_ms = 1e3 * (io_s[sl.stop - 1] - io_s[sl.start - 1])   # io between the phase's timed frames
+        print(f"\nphase {ph + 1}: {name}")
+        print("| node | callback ms/frame | model ms/frame | outside the model | of it JPEG decode | the rest |")
+        print("|---|---|---|---|---|---|")
+        rows = (("infrastructure", sum(f(i, "frame_ms")), sum(f(i, "model_ms")), sum(f(i, "decode_ms")), len(i)),
+                ("vehicle", sum(f(v, "frame_ms")) + io_ms, sum(f(v, "model_ms")),
+                 sum(f(v, "decode_ms")), len(v)))
+        for node, cb, model, dec, n in rows:
+            print(f"| {node} | {cb / n:.1f} | {model / n:.1f} | {100 * (cb - model) / cb:.2f} % | "
+                  f"{100 * dec / cb:.2f} % | {100 * (cb - model - dec) / cb:.2f} % |")
+        print("latency ms                       p50      p95")
+        print(f"end to end (publish -> dets) {pct(lat)}")
+        for side, ds, keys in (("infra", i, ("decode_ms", "prepare_ms", "model_ms", "encode_ms", "frame_ms")),
+                               ("vehicle", v, ("decode_ms", "prepare_ms", "model_ms", "frame_ms", "waited_ms"))):
+            for k in keys:
+                print(f"  {side + '.' + k:<27}{pct(f(ds, k))}")
+        print(f"feature: {v[-1]['feature_payload_bytes']} B payload, {v[-1]['feature_frame_bytes']} B frame; "
+              f"fused {sum(d['fused'] == '1' for d in v)}/{len(v)}")
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="lite")
-    p.add_argument("--pairs", type=int, default=8)
+    p.add_argument("--pairs", type=int, default=8, help="pairs per phase")
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--data", type=Path, default=None)
     p.add_argument("--wire", default="fp32")

@@ -81,8 +81,10 @@ def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) ->
     node = ["-p", f"device:={a.device}"]        # empty strings are not passed: `-p x:=` parses as no value
     node += [arg for k in ("checkpoint", "preset") if getattr(a, k) for arg in ("-p", f"{k}:={getattr(a, k)}")]
     inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
-    record = [FEATURE, DETECTIONS, DIAGNOSTICS, *inputs, GT_BOXES]   # GT last: only the recorder reads it, so the
-    # replay's wait for a reader on every topic also waits until the recorder has subscribed to everything
+    record = [FEATURE, DETECTIONS, DIAGNOSTICS, *inputs, GT_BOXES]
+    # the replay starts when each input has its two readers (its node and the recorder) and GT its one (the
+    # recorder): a node still discovering would miss the first frame and the vehicle would wait WAIT_MS for it
+    readers = [arg for t in inputs for arg in ("--readers", f"{t}=2")]
     return [
         Proc("infra", [py, "-m", "emiff_infra_node", "--ros-args", *node, "-p", f"wire:={a.wire}"], env, logs / "infra.log"),
         Proc("vehicle", [py, "-m", "emiff_vehicle_node", "--ros-args", *node, "-p", f"wait_ms:={WAIT_MS}"], env,
@@ -90,7 +92,8 @@ def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) ->
         Proc("record", [py, "-m", "emiff_cli", "record", *record, "-o", str(rec_path), "--discover-timeout", "300"],
              env, logs / "record.log"),
         Proc("replay", [py, "-m", "emiff_cli", "replay", str(input_mcap), "--lock-step", DETECTIONS, "--rate",
-                        str(REPLAY_RATE), "--wait-subscribers", "300", "--lock-timeout", "120", "--limit", str(n_frames)],
+                        str(REPLAY_RATE), "--wait-subscribers", "300", "--lock-timeout", "120", "--limit", str(n_frames),
+                        *readers],
              env, logs / "replay.log"),
     ]
 
@@ -122,9 +125,10 @@ def summarize(mcap: Path, pairs, results_dir: Path) -> tuple[dict, object]:
     rec = read_recording(mcap)
     vd = [f.diag or {} for f in rec.frames]
     fused = sum(d.get("fused") == "1" for d in vd)
-    lat = {f"vehicle.{k}": _pct([float(d[k]) for d in vd if k in d]) for k in ("prepare_ms", "model_ms", "frame_ms", "waited_ms")}
+    lat = {f"vehicle.{k}": _pct([float(d[k]) for d in vd if k in d])
+           for k in ("decode_ms", "prepare_ms", "model_ms", "frame_ms", "waited_ms")}
     lat.update({f"infra.{k}": _pct([float(d[k]) for d in rec.infra_diag if k in d])
-                for k in ("prepare_ms", "model_ms", "encode_ms", "frame_ms")})
+                for k in ("decode_ms", "prepare_ms", "model_ms", "encode_ms", "frame_ms")})
     feats = list(rec.features.values())
     res, _, _, _ = score(pairs, read_results(mcap_to_results(mcap, results_dir)), "dair")
     return {"frames": len(rec.frames), "fused": fused, "vehicle_only": len(rec.frames) - fused,

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from emiff_core.checkpoint import CheckpointError, load_half_checkpoint
-from emiff_core.data.pipeline import prepare_image
+from emiff_core.data.pipeline import decode_image, prepare_image
 from emiff_core.model.config import ModelConfig
 from emiff_core.model.detector import WIRES
 from emiff_core.model.infra_half import InfraHalf
@@ -74,7 +74,9 @@ def run_infra(cfg: ModelConfig, model: torch.nn.Module, inp: InfraInput, seq: in
     """One frame through InfraHalf and the codec; timings per stage in ms."""
     dev = next(model.parameters()).device
     t0 = time.perf_counter()
-    x, scale, _img_w, pad_hw = prepare_image(inp.jpeg, cfg)           # (1, 3, H_pad, W_pad)
+    bgr = decode_image(inp.jpeg, "infrastructure image")                # (H, W, 3) uint8
+    td = time.perf_counter()
+    x, scale, _img_w, pad_hw = prepare_image(bgr, cfg)                 # (1, 3, H_pad, W_pad)
     t1 = time.perf_counter()
     f_T = model(x.to(dev))                                              # (1, c, h, w)
     f_np = f_T.float().cpu().numpy()
@@ -86,5 +88,5 @@ def run_infra(cfg: ModelConfig, model: torch.nn.Module, inp: InfraInput, seq: in
     data = encode_frame(frame, wire.dtype, wire.quant, wire.zstd)
     t3 = time.perf_counter()
     payload = len(data) - HEADER_SIZE - CRC_SIZE       # int8 scales + tensor as stored (after zstd if on)
-    ms = {"prepare_ms": 1e3 * (t1 - t0), "model_ms": 1e3 * (t2 - t1), "encode_ms": 1e3 * (t3 - t2)}
+    ms = {"decode_ms": 1e3 * (td - t0), "prepare_ms": 1e3 * (t1 - td), "model_ms": 1e3 * (t2 - t1), "encode_ms": 1e3 * (t3 - t2)}
     return InfraOutput(data, payload, ms["model_ms"], ms)

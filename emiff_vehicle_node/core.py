@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from emiff_core.checkpoint import CheckpointError, load_half_checkpoint
-from emiff_core.data.pipeline import keep_ratio_size, padded_size, prepare_image
+from emiff_core.data.pipeline import decode_image, keep_ratio_size, padded_size, prepare_image
 from emiff_core.model.config import ModelConfig
 from emiff_core.model.detections import Detections
 from emiff_core.model.vehicle_half import VehicleHalf
@@ -113,7 +113,9 @@ def run_vehicle(cfg: ModelConfig, model: VehicleHalf, inp: VehicleInput, feature
     """Detections in vehicle_lidar for one frame; feature None = vehicle-only (VehicleHalf's fallback)."""
     dev = next(model.parameters()).device
     t0 = time.perf_counter()
-    x, scale, img_w, pad_hw = prepare_image(inp.jpeg, cfg)                              # (1, 3, H_pad, W_pad)
+    bgr = decode_image(inp.jpeg, "vehicle image")                                       # (H, W, 3) uint8
+    td = time.perf_counter()
+    x, scale, img_w, pad_hw = prepare_image(bgr, cfg)                                   # (1, 3, H_pad, W_pad)
     view_v = view_batch(inp.K, extrinsic(inp.T_world_camera, inp.T_world_vehicle_lidar), scale, img_w, pad_hw, dev)
     f_T, view_i = None, None
     if feature is not None and cfg.use_infra:
@@ -123,4 +125,5 @@ def run_vehicle(cfg: ModelConfig, model: VehicleHalf, inp: VehicleInput, feature
     t1 = time.perf_counter()
     dets = model.predict(x.to(dev), view_v, f_T, view_i)[0]
     t2 = time.perf_counter()
-    return VehicleOutput(dets, 1e3 * (t2 - t1), {"prepare_ms": 1e3 * (t1 - t0), "model_ms": 1e3 * (t2 - t1)})
+    return VehicleOutput(dets, 1e3 * (t2 - t1), {"decode_ms": 1e3 * (td - t0), "prepare_ms": 1e3 * (t1 - td),
+                                                    "model_ms": 1e3 * (t2 - t1)})

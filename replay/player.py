@@ -3,8 +3,8 @@
 Messages go out as the raw CDR bytes of the file (publisher.publish(bytes), spec/ros2_from_pypi.md §6),
 in file order (the converter's order: pairs in data_info order, each pair sorted by log time), at
 log-time spacing divided by --rate. Publishers are RELIABLE (msg_codec/qos.py), and before the first
-message the player waits (up to --wait-subscribers) until every publisher has a matched reader, so no
-frame is lost to discovery. --lock-step TOPIC waits after each vehicle image for the response with that
+message the player waits (up to --wait-subscribers) until every publisher has a matched reader (or as many
+as --readers TOPIC=N asks, e.g. a node and a recorder on one topic), so no frame is lost to discovery. --lock-step TOPIC waits after each vehicle image for the response with that
 image's stamp (the vehicle node's detections), counting timeouts; the clock is paused while waiting.
 The wait starts once that vehicle frame is out (the image's camera_info and poses too; the whole pair
 for converter files), since a responder needs all of them.
@@ -39,6 +39,7 @@ class PlayOptions:
     wait_subscribers_s: float = 5.0
     topics: list[str] | None = None
     restamp: bool = False
+    min_readers: dict[str, int] = field(default_factory=dict)   # topic -> readers to wait for (else 1)
 
 
 @dataclass
@@ -147,6 +148,10 @@ class Player:
         missing = [t for t in (opts.topics or []) if t not in types]
         if missing:
             raise McapIOError(f"{path}: no topic {', '.join(missing)}; it has {', '.join(sorted(types))}")
+        extra = [f"{t}={n}" for t, n in opts.min_readers.items()
+                 if t not in types or (opts.topics is not None and t not in opts.topics)]
+        if extra:
+            raise McapIOError(f"--readers {', '.join(extra)}: not a topic this replay publishes from {path}")
         self.topics = [t for t in types if opts.topics is None or t in opts.topics]
         pairs_meta = read_metadata(path).get(METADATA_PAIRS)
         self.grouped = pairs_meta is not None  # converter file: sequence = pair index
@@ -167,7 +172,8 @@ class Player:
         pubs = list(self.pubs.values()) + ([self.clock_pub] if self.clock_pub else [])
 
         def lonely() -> list[str]:
-            out = [p.topic_name for p in pubs if p.get_subscription_count() == 0]
+            out = [f"{p.topic_name} ({p.get_subscription_count()}/{self.opts.min_readers.get(p.topic_name, 1)} readers)"
+                   for p in pubs if p.get_subscription_count() < self.opts.min_readers.get(p.topic_name, 1)]
             if self.lock is not None and self.lock.sub.get_publisher_count() == 0:
                 out.append(f"{self.opts.lock_step} (lock-step, no publisher)")
             return out
@@ -310,6 +316,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lock-timeout", type=float, default=5.0, help="seconds to wait per frame (default 5)")
     p.add_argument("--wait-subscribers", type=float, default=5.0,
                    help="seconds to wait for a matched reader on every topic before starting (default 5)")
+    p.add_argument("--readers", action="append", default=[], metavar="TOPIC=N",
+                   help="wait for N matched readers on TOPIC before starting, not 1 (repeatable)")
     p.add_argument("--topics", nargs="+", default=None, help="only these topics")
     p.add_argument("--restamp", action="store_true", help="header.stamp := publish wall time (latency benchmarks)")
     return p
@@ -324,7 +332,19 @@ def _options(a: argparse.Namespace) -> PlayOptions:
             raise ValueError(f"{name} {value}: expected a positive number")
     return PlayOptions(rate=a.rate, loop=a.loop, start_s=a.start, limit=a.limit, clock=a.clock,
                        lock_step=a.lock_step, lock_type=a.lock_type, lock_timeout_s=a.lock_timeout,
-                       wait_subscribers_s=a.wait_subscribers, topics=a.topics, restamp=a.restamp)
+                       wait_subscribers_s=a.wait_subscribers, topics=a.topics, restamp=a.restamp,
+                       min_readers=parse_readers(a.readers))
+
+
+def parse_readers(items: list[str]) -> dict[str, int]:
+    """['/a=2', '/b=3'] -> {'/a': 2, '/b': 3}; a malformed item -> ValueError naming it."""
+    out: dict[str, int] = {}
+    for item in items:
+        topic, sep, n = item.rpartition("=")
+        if not sep or not topic.startswith("/") or not n.isdigit() or int(n) < 1:
+            raise ValueError(f"--readers {item!r}: expected TOPIC=N, e.g. /vehicle/camera/image/compressed=2")
+        out[topic] = int(n)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,6 +25,8 @@ from emiff_core.model.views import ViewBatch
 # mmcv Normalize of the official config (§1), applied after BGR -> RGB
 MEAN_RGB = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 STD_RGB = np.array([58.395, 57.12, 57.375], dtype=np.float32)
+_MEAN_RGB_T = torch.from_numpy(MEAN_RGB).view(3, 1, 1)
+_STD_RGB_T = torch.from_numpy(STD_RGB).view(3, 1, 1)
 # ObjectRangeFilter of the training pipeline: BEV (x0, y0, x1, y1), centre strictly inside (§1)
 TRAIN_BEV_RANGE = (0.0, -39.68, 92.16, 39.68)
 FLIP_RATIO = 0.5
@@ -69,16 +71,31 @@ def sample_train_target(rng: np.random.Generator, scales) -> tuple[int, int]:
     return int(rng.integers(min(longs), max(longs) + 1)), int(rng.integers(min(shorts), max(shorts) + 1))
 
 
-def resize_normalize(bgr: np.ndarray, target: tuple[int, int], flip: bool) -> tuple[Tensor, tuple[float, float], int]:
-    """(H, W, 3) BGR -> (3, h, w) float32 normalised RGB, (sw, sh), resized width w (unpadded)."""
+def _resize(bgr: np.ndarray, target: tuple[int, int], flip: bool) -> tuple[np.ndarray, tuple[float, float]]:
+    """(H, W, 3) BGR -> (h, w, 3) BGR flipped (optional) and resized keeping the ratio, (sw, sh)."""
     h0, w0 = bgr.shape[:2]
     if flip:  # the official order flips before the resize (§1)
         bgr = cv2.flip(bgr, 1)
     w, h = keep_ratio_size(w0, h0, target)
-    img = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_LINEAR)  # mmcv 'bilinear'
-    rgb = img[:, :, ::-1].astype(np.float32)
-    rgb = (rgb - MEAN_RGB) / STD_RGB
-    return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))), (w / w0, h / h0), w
+    return cv2.resize(bgr, (w, h), interpolation=cv2.INTER_LINEAR), (w / w0, h / h0)  # mmcv 'bilinear'
+
+
+def normalize_into(dst: Tensor, bgr: np.ndarray) -> None:
+    """(h, w, 3) uint8 BGR -> dst (3, h, w) float32: RGB, (x - mean) / std (mmcv Normalize), written in place.
+
+    Float32 subtract then divide, as numpy's `(rgb - MEAN_RGB) / STD_RGB` does, so the values are the same bits;
+    one pass into the caller's (padded) buffer instead of four temporaries (bench/bench_nodes.py).
+    """
+    dst.copy_(torch.from_numpy(bgr).permute(2, 0, 1).flip(0))   # (3, h, w) RGB, uint8 -> float32
+    dst.sub_(_MEAN_RGB_T).div_(_STD_RGB_T)
+
+
+def resize_normalize(bgr: np.ndarray, target: tuple[int, int], flip: bool) -> tuple[Tensor, tuple[float, float], int]:
+    """(H, W, 3) BGR -> (3, h, w) float32 normalised RGB, (sw, sh), resized width w (unpadded)."""
+    img, scale = _resize(bgr, target, flip)
+    out = torch.empty((3, img.shape[0], img.shape[1]), dtype=torch.float32)
+    normalize_into(out, img)
+    return out, scale, img.shape[1]
 
 
 def padded_size(h: int, w: int, divisor: int) -> tuple[int, int]:
@@ -100,10 +117,14 @@ def prepare_image(src: bytes | np.ndarray, cfg: ModelConfig):
     """Test-time preprocessing of one image, shared by offline inference and the nodes.
 
     src: JPEG bytes or a BGR array. Returns (Tensor[1, 3, H_pad, W_pad], (sw, sh), img_w, (H_pad, W_pad)).
+    Same values as resize_normalize + pad_stack, normalised straight into the zero-padded buffer.
     """
-    img, scale, img_w = resize_normalize(decode_image(src), tuple(cfg.image_size), flip=False)
-    x = pad_stack([img], cfg.pad_divisor)  # (1, 3, H_pad, W_pad)
-    return x, scale, img_w, (x.shape[2], x.shape[3])
+    img, scale = _resize(decode_image(src), tuple(cfg.image_size), flip=False)
+    h, w = img.shape[:2]
+    H, W = padded_size(h, w, cfg.pad_divisor)
+    x = torch.zeros((1, 3, H, W), dtype=torch.float32)   # (1, 3, H_pad, W_pad), bottom/right zeros
+    normalize_into(x[0, :, :h, :w], img)
+    return x, scale, w, (H, W)
 
 
 def flip_boxes(boxes: np.ndarray) -> np.ndarray:

@@ -10,7 +10,8 @@ from torch import nn
 
 from emiff_core.checkpoint import CheckpointError, export_checkpoint, load_checkpoint, save_checkpoint
 from emiff_core.data.pipeline import (MEAN_RGB, STD_RGB, ImageError, PairDataset, apply_pipeline, keep_ratio_size,
-                                      make_collate, prepare_image, range_filter, sample_train_target)
+                                      make_collate, pad_stack, prepare_image, range_filter,
+                                      resize_normalize, sample_train_target)
 from emiff_core.data.types import CameraCalib, PairSample
 from emiff_core.geometry.transforms import inv_T, project
 from emiff_core.model.config import resolve
@@ -92,6 +93,26 @@ def test_test_resize_pad_and_normalisation():
     np.testing.assert_allclose(x[0, :, 100, 100].numpy(), want, rtol=1e-5)
     np.testing.assert_allclose(x[0, :, 539, 959].numpy(), want, rtol=1e-5)
     assert torch.count_nonzero(x[0, :, 540:, :]) == 0                   # pad bottom/right with 0
+
+
+def test_prepare_image_same_bits_as_the_plain_formula():
+    """The in-place normalise into the padded buffer == numpy's (rgb - mean) / std, padded, bit for bit,
+    and == resize_normalize + pad_stack (what training's collate does), for a plain and a flipped view."""
+    cfg = resolve("lite")
+    bgr = np.random.default_rng(1).integers(0, 256, (540, 960, 3), dtype=np.uint8)
+    x, scale, img_w, (H, W) = prepare_image(bgr, cfg)
+    small = cv2.resize(bgr, (320, 180), interpolation=cv2.INTER_LINEAR)
+    plain = ((small[:, :, ::-1].astype(np.float32) - MEAN_RGB) / STD_RGB).transpose(2, 0, 1)
+    want = np.zeros((1, 3, H, W), np.float32)
+    want[0, :, :180, :320] = plain
+    assert (H, W, img_w) == (192, 320, 320)
+    np.testing.assert_array_equal(x.numpy(), want)
+    img, _, w = resize_normalize(bgr, tuple(cfg.image_size), flip=False)
+    assert torch.equal(pad_stack([img], cfg.pad_divisor), x) and w == 320
+    flipped, _, _ = resize_normalize(bgr, tuple(cfg.image_size), flip=True)
+    small_f = cv2.resize(cv2.flip(bgr, 1), (320, 180), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(
+        flipped.numpy(), ((small_f[:, :, ::-1].astype(np.float32) - MEAN_RGB) / STD_RGB).transpose(2, 0, 1))
 
 
 def test_prepare_image_jpeg_bytes_and_bad_bytes():

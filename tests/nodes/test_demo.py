@@ -32,6 +32,7 @@ def test_demo_json_mcap_and_pictures(ros_domain, tiny_set, tmp_path):
     assert s["exit_codes"] == {"infra": 0, "vehicle": 0, "record": 0, "replay": 0}
     assert 0 < s["feature_payload_bytes"] < s["feature_message_bytes"]
     assert s["latency_ms"]["vehicle.model_ms"]["p50"] > 0 and s["latency_ms"]["infra.model_ms"]["p95"] > 0
+    assert s["latency_ms"]["vehicle.decode_ms"]["p50"] > 0 and s["latency_ms"]["infra.decode_ms"]["p50"] > 0
     mcap = Path(s["mcap"])
     with open(mcap, "rb") as f:
         reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])

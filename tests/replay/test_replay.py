@@ -157,6 +157,34 @@ def test_lock_step_waits_for_each_response(ros_domain, tmp_path, small_mcap):
         assert nxt["recv_ns"] > prev["answered_at_ns"]
 
 
+def test_readers_waits_for_every_reader_asked_for(ros_domain, tmp_path, small_mcap):
+    """--readers TOPIC=2: the replay holds the first frame until a second reader has matched, so a reader that
+    comes 3 s late still gets every message (without it the 3 frames would be out in a fraction of a second)."""
+    vehicle = expected_by_topic(small_mcap)[conv.VEHICLE_IMAGE]
+    topic = [f"{conv.VEHICLE_IMAGE}=sensor_msgs/msg/CompressedImage"]
+    early = Probe(ros_domain, tmp_path, "sub", "--topics", *topic, "--expect", "3", "--timeout", "60", name="early")
+    proc = subprocess.Popen([EMIFF, "replay", str(small_mcap), "--rate", "50", "--topics", conv.VEHICLE_IMAGE,
+                             "--wait-subscribers", "60", "--readers", f"{conv.VEHICLE_IMAGE}=2"],
+                            env=ros_domain, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    assert proc.poll() is None, proc.communicate()   # still waiting for the second reader
+    late = Probe(ros_domain, tmp_path, "sub", "--topics", *topic, "--expect", "3", "--timeout", "60", name="late")
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err[-3000:]
+    assert parse_summary(out)["messages"] == "3"
+    for probe in (early, late):
+        assert received_by_topic(probe.finish())[conv.VEHICLE_IMAGE] == vehicle
+
+
+def test_readers_bad_values_are_one_line(ros_domain, small_mcap):
+    for arg, words in (("/vehicle/camera/image/compressed", "expected TOPIC=N"), ("/x=0", "expected TOPIC=N"),
+                       ("/not/in/file=2", "not a topic this replay publishes")):
+        res = subprocess.run([EMIFF, "replay", str(small_mcap), "--readers", arg, "--wait-subscribers", "0"],
+                             env=ros_domain, capture_output=True, text=True, timeout=60)
+        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert res.stderr.startswith("emiff replay:") and words in res.stderr and arg in res.stderr, res.stderr
+
+
 def test_lock_step_timeouts_are_counted(ros_domain, small_mcap):
     s = replay(ros_domain, small_mcap, "--rate", "50", "--lock-step", "/vehicle/emiff/detections",
                "--lock-timeout", "0.3", "--wait-subscribers", "0")

@@ -9,10 +9,12 @@ is one frame's own cost, not queueing. Two phases of --pairs pairs each, the sam
   2. as a pipeline: both sides of a pair published together; the vehicle node decodes its image while the
      infrastructure node computes, then waits for the feature (both share this machine's cores).
 Reported:
-  - per node and phase, the share of callback time spent outside the model call (target < 5 %): infrastructure =
-    (callback time - model time) / callback time over all frames; vehicle = the same, with its io callbacks
-    (subscriptions, pairing timer) added to the callback time; split into the JPEG decode of the camera
-    image (cv2.imdecode, a fixed cost per image size) and the rest (resize/normalise, codec, ROS);
+  - per node and phase, the share of callback time spent outside the model call (target < 5 %):
+    (callback time - model time) / callback time summed over the frames, and the median of the per-frame
+    shares (robust to a frame the scheduler delayed); callback time = the frame's callback plus the node's
+    other callbacks and its diagnostics message (infrastructure: camera_info and pose; vehicle:
+    subscriptions, pairing timer); the JPEG decode of the camera image (cv2.imdecode, a fixed cost per
+    image size) is also given as a share of the callback time;
   - end-to-end latency: vehicle image published -> detections received in this process, p50 / p95; in phase 2
     it includes the infrastructure node's work, since the vehicle waits for the frame's own feature;
   - the nodes' stage latencies from /diagnostics.
@@ -107,16 +109,18 @@ def report(bus: Bus, e2e: list[float], m: int) -> None:
     for ph, name in enumerate(PHASES):
         sl = slice(ph * m + 1, (ph + 1) * m)       # the phase's frames less its first
         v, i, lat = v_all[sl], i_all[sl], e2e[sl]
-        io_ms = 1e3 * (io_s[sl.stop - 1] - io_s[sl.start - 1])   # io between the phase's timed frames
         print(f"\nphase {ph + 1}: {name}")
-        print("| node | callback ms/frame | model ms/frame | outside the model | of it JPEG decode | the rest |")
+        print("| node | callback ms/frame | model ms/frame | outside the model | median frame | of it JPEG decode |")
         print("|---|---|---|---|---|---|")
-        rows = (("infrastructure", sum(f(i, "frame_ms")), sum(f(i, "model_ms")), sum(f(i, "decode_ms")), len(i)),
-                ("vehicle", sum(f(v, "frame_ms")) + io_ms, sum(f(v, "model_ms")),
-                 sum(f(v, "decode_ms")), len(v)))
-        for node, cb, model, dec, n in rows:
-            print(f"| {node} | {cb / n:.1f} | {model / n:.1f} | {100 * (cb - model) / cb:.2f} % | "
-                  f"{100 * dec / cb:.2f} % | {100 * (cb - model - dec) / cb:.2f} % |")
+        i_cb = [a + b for a, b in zip(f(i, "frame_ms"), f(i, "io_ms"))]
+        v_io = [1e3 * (io_s[k] - io_s[k - 1]) for k in range(sl.start, sl.stop)]   # io since the previous frame
+        v_cb = [a + b for a, b in zip(f(v, "frame_ms"), v_io)]
+        for node, cb, model, dec in (("infrastructure", i_cb, f(i, "model_ms"), f(i, "decode_ms")),
+                                     ("vehicle", v_cb, f(v, "model_ms"), f(v, "decode_ms"))):
+            share = 100 * (sum(cb) - sum(model)) / sum(cb)
+            median = 100 * float(np.median([(c - m_) / c for c, m_ in zip(cb, model)]))
+            print(f"| {node} | {np.mean(cb):.1f} | {np.mean(model):.1f} | {share:.2f} % | {median:.2f} % | "
+                  f"{100 * sum(dec) / sum(cb):.2f} % |")
         print("latency ms                       p50      p95")
         print(f"end to end (publish -> dets) {pct(lat)}")
         for side, ds, keys in (("infra", i, ("decode_ms", "prepare_ms", "model_ms", "encode_ms", "frame_ms")),

@@ -43,6 +43,7 @@ class InfraNode(Node):
         self.seq = 0
         self.busy_s = 0.0    # time inside callbacks, and inside the model call (bench/bench_nodes.py)
         self.model_s = 0.0
+        self.io_pending_s = 0.0  # callbacks that did not complete a frame, since the last frame (its camera_info, pose)
         self.pub = self.create_publisher(CompressedImage, p["feature_topic"], FEATURE)
         self.diag = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], DIAGNOSTICS)
         for key, cls, topic in (("info", CameraInfo, p["camera_info_topic"]), ("pose", PoseStamped, p["pose_topic"]),
@@ -59,6 +60,8 @@ class InfraNode(Node):
                                       f"{self.sync.dropped} dropped so far)")
         if done is not None:
             self.on_frame(done, t0)
+        else:
+            self.io_pending_s += time.perf_counter() - t0
         self.busy_s += time.perf_counter() - t0
 
     def on_frame(self, m, t0: float) -> None:
@@ -74,5 +77,8 @@ class InfraNode(Node):
         self.model_s += out.model_ms / 1e3
         values = {**out.timings_ms, "payload_bytes": out.payload_bytes, "frame_bytes": len(out.frame),
                   "seq": self.seq - 1, "dropped": self.sync.dropped, "frame_ms": 1e3 * (time.perf_counter() - t0),
-                  "busy_s": self.busy_s, "model_s": self.model_s}
+                  "busy_s": self.busy_s, "model_s": self.model_s,
+                  "io_ms": 1e3 * self.io_pending_s}
+        t_diag = time.perf_counter()
         self.diag.publish(diagnostic_array(m.stamp_ns, NAME, Level.OK, "feature sent", values, FRAME_ID))
+        self.io_pending_s = time.perf_counter() - t_diag   # this diagnostics message: counted with the next frame

@@ -126,5 +126,7 @@ class VehicleNode(Node):
                       feature_frame_bytes=feature.frame_bytes if fused else 0, dropped=self.sync.dropped,
                       frame_ms=1e3 * (time.perf_counter() - t0), io_s=self.io_s, compute_s=self.compute_s,
                       model_s=self.model_s, **self.counts)
+        t_diag = time.perf_counter()
         self.diag.publish(diagnostic_array(m.stamp_ns, NAME, Level.OK if fused else Level.WARN,
                                            "fused" if fused else "vehicle-only", values, FRAME_ID))
+        self.io_s += time.perf_counter() - t_diag   # this diagnostics message: in the next frame's io_s

@@ -25,8 +25,7 @@ from emiff_core.model.views import ViewBatch
 # mmcv Normalize of the official config (§1), applied after BGR -> RGB
 MEAN_RGB = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 STD_RGB = np.array([58.395, 57.12, 57.375], dtype=np.float32)
-_MEAN_RGB_T = torch.from_numpy(MEAN_RGB).view(3, 1, 1)
-_STD_RGB_T = torch.from_numpy(STD_RGB).view(3, 1, 1)
+_MEAN_RGB_3, _STD_RGB_3 = MEAN_RGB.reshape(3, 1, 1), STD_RGB.reshape(3, 1, 1)
 # ObjectRangeFilter of the training pipeline: BEV (x0, y0, x1, y1), centre strictly inside (§1)
 TRAIN_BEV_RANGE = (0.0, -39.68, 92.16, 39.68)
 FLIP_RATIO = 0.5
@@ -80,22 +79,23 @@ def _resize(bgr: np.ndarray, target: tuple[int, int], flip: bool) -> tuple[np.nd
     return cv2.resize(bgr, (w, h), interpolation=cv2.INTER_LINEAR), (w / w0, h / h0)  # mmcv 'bilinear'
 
 
-def normalize_into(dst: Tensor, bgr: np.ndarray) -> None:
-    """(h, w, 3) uint8 BGR -> dst (3, h, w) float32: RGB, (x - mean) / std (mmcv Normalize), written in place.
+def normalize_into(dst: np.ndarray, bgr: np.ndarray) -> None:
+    """(h, w, 3) uint8 BGR -> dst (3, h, w) float32 view: RGB, (x - mean) / std (mmcv Normalize), in place.
 
-    Float32 subtract then divide, as numpy's `(rgb - MEAN_RGB) / STD_RGB` does, so the values are the same bits;
-    one pass into the caller's (padded) buffer instead of four temporaries (bench/bench_nodes.py).
+    Float32 subtract then divide, as `(rgb.astype(float32) - MEAN_RGB) / STD_RGB` does, so the values are the
+    same bits; two numpy passes into the caller's (padded) buffer instead of four temporaries, on one thread
+    (a torch op here would wake torch's thread pool and wait on it: bench/bench_nodes.py).
     """
-    dst.copy_(torch.from_numpy(bgr).permute(2, 0, 1).flip(0))   # (3, h, w) RGB, uint8 -> float32
-    dst.sub_(_MEAN_RGB_T).div_(_STD_RGB_T)
+    np.subtract(bgr.transpose(2, 0, 1)[::-1], _MEAN_RGB_3, out=dst)   # (3, h, w) RGB view of the uint8 image
+    np.divide(dst, _STD_RGB_3, out=dst)
 
 
 def resize_normalize(bgr: np.ndarray, target: tuple[int, int], flip: bool) -> tuple[Tensor, tuple[float, float], int]:
     """(H, W, 3) BGR -> (3, h, w) float32 normalised RGB, (sw, sh), resized width w (unpadded)."""
     img, scale = _resize(bgr, target, flip)
-    out = torch.empty((3, img.shape[0], img.shape[1]), dtype=torch.float32)
+    out = np.empty((3, img.shape[0], img.shape[1]), dtype=np.float32)
     normalize_into(out, img)
-    return out, scale, img.shape[1]
+    return torch.from_numpy(out), scale, img.shape[1]
 
 
 def padded_size(h: int, w: int, divisor: int) -> tuple[int, int]:
@@ -122,9 +122,9 @@ def prepare_image(src: bytes | np.ndarray, cfg: ModelConfig):
     img, scale = _resize(decode_image(src), tuple(cfg.image_size), flip=False)
     h, w = img.shape[:2]
     H, W = padded_size(h, w, cfg.pad_divisor)
-    x = torch.zeros((1, 3, H, W), dtype=torch.float32)   # (1, 3, H_pad, W_pad), bottom/right zeros
+    x = np.zeros((1, 3, H, W), dtype=np.float32)   # (1, 3, H_pad, W_pad), bottom/right zeros
     normalize_into(x[0, :, :h, :w], img)
-    return x, scale, w, (H, W)
+    return torch.from_numpy(x), scale, w, (H, W)
 
 
 def flip_boxes(boxes: np.ndarray) -> np.ndarray:

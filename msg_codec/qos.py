@@ -13,15 +13,17 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-def reliable(depth: int = 10) -> QoSProfile:
-    """RELIABLE, VOLATILE, keep the last `depth`: every named profile below is one of these."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+def reliable(depth: int = 10, latched: bool = False) -> QoSProfile:
+    """RELIABLE, keep the last `depth`, VOLATILE (or TRANSIENT_LOCAL if latched): every named profile below."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 
 
 REPLAY_PUB = reliable()     # /vehicle/*, /infrastructure/camera/*, /ground_truth/boxes as `emiff replay` publishes them
 SENSOR_SUB = reliable()     # camera, camera_info and pose subscriptions of the two nodes
-FEATURE = reliable()        # /infrastructure/emiff/feature: small frames, every one counts for the fused result
+FEATURE = reliable(latched=True)  # /infrastructure/emiff/feature: small frames, every one counts for the fused
+# result; TRANSIENT_LOCAL on both ends, so a vehicle node that matches the infrastructure node late (discovery
+# under load, a restart) still gets the last 10 features, and its pairing takes the one within max_age_ms
 DETECTIONS = reliable()     # /vehicle/emiff/detections: one array per vehicle frame; replay --lock-step waits on it
 DIAGNOSTICS = reliable()    # /diagnostics
 CLOCK = reliable(depth=1)   # /clock: rclpy's TimeSource reads BEST_EFFORT depth 1; a RELIABLE writer matches it

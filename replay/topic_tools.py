@@ -28,7 +28,10 @@ def _stats(values: list[float]) -> tuple[float, float, float, float]:
 
 
 class _Tool:
-    """Subscribe to one topic (type from the graph, publishers' QoS) and count/stop as asked."""
+    """Subscribe to one topic (type from the graph, publishers' QoS) and count/stop as asked.
+    LIVE_ONLY: a VOLATILE reader even for TRANSIENT_LOCAL writers (the feature topic), so a rate or bandwidth
+    is not inflated by the writers' history arriving at once on match."""
+    LIVE_ONLY = False
 
     def __init__(self, node, topic: str, count: int | None, duration_s: float | None, discover_s: float, raw: bool):
         from msg_codec.qos import matching_subscription_qos
@@ -37,6 +40,9 @@ class _Tool:
         self.type_name = discover_types(node, [topic], discover_s)[topic]
         self.cls = msg_class(self.type_name)
         qos = matching_subscription_qos([i.qos_profile for i in node.get_publishers_info_by_topic(topic)])
+        if self.LIVE_ONLY:
+            from rclpy.qos import DurabilityPolicy
+            qos.durability = DurabilityPolicy.VOLATILE
         self.received = 0
         node.create_subscription(self.cls, topic, self._on_message, qos, raw=raw)
 
@@ -65,6 +71,8 @@ class _Tool:
 
 
 class _Hz(_Tool):
+    LIVE_ONLY = True
+
     def __init__(self, *args, window: int = 100, **kw):
         super().__init__(*args, **kw)
         self.window = window
@@ -90,6 +98,8 @@ class _Hz(_Tool):
 
 
 class _Bw(_Tool):
+    LIVE_ONLY = True
+
     def __init__(self, *args, each: bool = False, **kw):
         super().__init__(*args, **kw)
         self.each = each

@@ -1,0 +1,41 @@
+"""A vehicle node that comes up after the infrastructure node has sent a frame's feature (a late discovery
+match under load, a restarted vehicle node): the feature topic is TRANSIENT_LOCAL on both ends
+(msg_codec/qos.py), so the vehicle node still receives that feature and fuses the frame with it instead of
+waiting `wait_ms` and going vehicle-only."""
+from __future__ import annotations
+
+import pytest
+
+from tests.nodes.harness import (DIAGNOSTICS, FEATURE, INFRA_INPUTS, VEHICLE_INPUTS, Bus, start_node, stop,
+                                 vehicle_diag, wait_ready)
+
+pytestmark = pytest.mark.ros
+WAIT_MS = 8000.0      # as in test_infra_restart: room for a loaded 2-core machine
+
+
+def test_vehicle_node_started_after_the_feature_still_fuses(ros_domain, tiny_set, tmp_path):
+    ck = str(tiny_set.checkpoint)
+    bus = Bus(ros_domain, tiny_set.mcap)
+    infra = start_node("infra", ros_domain, tmp_path / "infra.log", {"checkpoint": ck})
+    vehicle = None
+    try:
+        wait_ready(infra, tmp_path / "infra.log")
+        bus.wait_matched(INFRA_INPUTS)
+        bus.publish_pair(0, sides=("infrastructure",))
+        feats = bus.wait_count(FEATURE, 1, timeout_s=120)
+        assert feats[0].stamp_ns == bus.infra_stamp(0)           # the feature is out: no vehicle node yet
+        vehicle = start_node("vehicle", ros_domain, tmp_path / "vehicle.log",
+                             {"checkpoint": ck, "wait_ms": WAIT_MS, "max_age_ms": 200.0})
+        wait_ready(vehicle, tmp_path / "vehicle.log")
+        bus.wait_matched(VEHICLE_INPUTS)
+        stamp = bus.publish_pair(0, sides=("vehicle",))
+        diag = bus.wait_count(DIAGNOSTICS, 1, timeout_s=120, name="emiff_vehicle_node")[-1]
+        d = vehicle_diag(diag)
+        assert diag.stamp_ns == stamp
+        assert d["fused"] == "1" and int(d["feature_stamp_ns"]) == bus.infra_stamp(0), d
+        assert float(d["waited_ms"]) < WAIT_MS, d
+        assert len(bus.got[FEATURE]) == 1                        # one frame in, one feature: nothing re-sent live
+    finally:
+        codes = [stop(p) for p in (infra, vehicle) if p is not None]
+        bus.close()
+    assert codes == [0, 0]

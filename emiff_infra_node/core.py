@@ -88,5 +88,6 @@ def run_infra(cfg: ModelConfig, model: torch.nn.Module, inp: InfraInput, seq: in
     data = encode_frame(frame, wire.dtype, wire.quant, wire.zstd)
     t3 = time.perf_counter()
     payload = len(data) - HEADER_SIZE - CRC_SIZE       # int8 scales + tensor as stored (after zstd if on)
-    ms = {"decode_ms": 1e3 * (td - t0), "prepare_ms": 1e3 * (t1 - td), "model_ms": 1e3 * (t2 - t1), "encode_ms": 1e3 * (t3 - t2)}
+    ms = {"decode_ms": 1e3 * (td - t0), "prepare_ms": 1e3 * (t1 - td), "model_ms": 1e3 * (t2 - t1),
+          "encode_ms": 1e3 * (t3 - t2)}
     return InfraOutput(data, payload, ms["model_ms"], ms)

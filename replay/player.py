@@ -6,8 +6,9 @@ log-time spacing divided by --rate. Publishers are RELIABLE (msg_codec/qos.py), 
 message the player waits (up to --wait-subscribers) until every publisher has a matched reader (or as many
 as --readers TOPIC=N asks, e.g. a node and a recorder on one topic), so no frame is lost to discovery.
 --lock-step TOPIC waits after each vehicle image for the response with that image's stamp (the vehicle
-node's detections), counting timeouts; the clock is paused while waiting. The wait starts once that vehicle frame is out (the image's camera_info and poses too; the whole pair
-for converter files), since a responder needs all of them.
+node's detections), counting timeouts; the clock is paused while waiting. The wait starts once that vehicle
+frame is out (the image's camera_info and poses too; the whole pair for converter files), since a responder
+needs all of them.
 """
 from __future__ import annotations
 

@@ -105,18 +105,20 @@ def report(bus: Bus, e2e: list[float], m: int) -> None:
     v_all = [d for d in (diagnostic_values(r.msg, "emiff_vehicle_node") for r in got) if d]
     i_all = [d for d in (diagnostic_values(r.msg, "emiff_infra_node") for r in got) if d]
     f = lambda ds, k: [float(d[k]) for d in ds]  # noqa: E731
-    io_s = f(v_all, "io_s")                        # cumulative seconds in the vehicle node's io callbacks
+
+    def callback_ms(ds_all: list[dict], sl: slice) -> list[float]:
+        """Per frame: its callback + the node's io callbacks since the previous frame (io_s is cumulative)."""
+        io_s = f(ds_all, "io_s")
+        return [float(ds_all[k]["frame_ms"]) + 1e3 * (io_s[k] - io_s[k - 1]) for k in range(sl.start, sl.stop)]
+
     for ph, name in enumerate(PHASES):
         sl = slice(ph * m + 1, (ph + 1) * m)       # the phase's frames less its first
         v, i, lat = v_all[sl], i_all[sl], e2e[sl]
         print(f"\nphase {ph + 1}: {name}")
         print("| node | callback ms/frame | model ms/frame | outside the model | median frame | of it JPEG decode |")
         print("|---|---|---|---|---|---|")
-        i_cb = [a + b for a, b in zip(f(i, "frame_ms"), f(i, "io_ms"))]
-        v_io = [1e3 * (io_s[k] - io_s[k - 1]) for k in range(sl.start, sl.stop)]   # io since the previous frame
-        v_cb = [a + b for a, b in zip(f(v, "frame_ms"), v_io)]
-        for node, cb, model, dec in (("infrastructure", i_cb, f(i, "model_ms"), f(i, "decode_ms")),
-                                     ("vehicle", v_cb, f(v, "model_ms"), f(v, "decode_ms"))):
+        for node, cb, model, dec in (("infrastructure", callback_ms(i_all, sl), f(i, "model_ms"), f(i, "decode_ms")),
+                                     ("vehicle", callback_ms(v_all, sl), f(v, "model_ms"), f(v, "decode_ms"))):
             share = 100 * (sum(cb) - sum(model)) / sum(cb)
             median = 100 * float(np.median([(c - m_) / c for c, m_ in zip(cb, model)]))
             print(f"| {node} | {np.mean(cb):.1f} | {np.mean(model):.1f} | {share:.2f} % | {median:.2f} % | "

@@ -41,9 +41,10 @@ class InfraNode(Node):
         self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"])
         self.sync = ExactTimeSync(("image", "info", "pose"), queue_size=p["sync_queue"])
         self.seq = 0
-        self.busy_s = 0.0    # time inside callbacks, and inside the model call (bench/bench_nodes.py)
+        self.busy_s = 0.0    # time inside callbacks, and inside the model call
         self.model_s = 0.0
-        self.io_pending_s = 0.0  # callbacks that did not complete a frame, since the last frame (its camera_info, pose)
+        self.io_s = 0.0      # callbacks that completed no frame (camera_info, pose) and diagnostics messages, as the
+        # vehicle node's io_s: bench/bench_nodes.py adds the difference between two frames to the frame's callback
         self.pub = self.create_publisher(CompressedImage, p["feature_topic"], FEATURE)
         self.diag = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], DIAGNOSTICS)
         for key, cls, topic in (("info", CameraInfo, p["camera_info_topic"]), ("pose", PoseStamped, p["pose_topic"]),
@@ -61,7 +62,7 @@ class InfraNode(Node):
         if done is not None:
             self.on_frame(done, t0)
         else:
-            self.io_pending_s += time.perf_counter() - t0
+            self.io_s += time.perf_counter() - t0
         self.busy_s += time.perf_counter() - t0
 
     def on_frame(self, m, t0: float) -> None:
@@ -77,8 +78,7 @@ class InfraNode(Node):
         self.model_s += out.model_ms / 1e3
         values = {**out.timings_ms, "payload_bytes": out.payload_bytes, "frame_bytes": len(out.frame),
                   "seq": self.seq - 1, "dropped": self.sync.dropped, "frame_ms": 1e3 * (time.perf_counter() - t0),
-                  "busy_s": self.busy_s, "model_s": self.model_s,
-                  "io_ms": 1e3 * self.io_pending_s}
+                  "busy_s": self.busy_s, "model_s": self.model_s, "io_s": self.io_s}
         t_diag = time.perf_counter()
         self.diag.publish(diagnostic_array(m.stamp_ns, NAME, Level.OK, "feature sent", values, FRAME_ID))
-        self.io_pending_s = time.perf_counter() - t_diag   # this diagnostics message: counted with the next frame
+        self.io_s += time.perf_counter() - t_diag   # this diagnostics message: in the next frame's io_s

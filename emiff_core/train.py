@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--backbone-lr-mult", type=float, default=0.1)
+    p.add_argument("--dcn-offset-lr-mult", type=float, default=1.0,
+                   help="lr multiplier of the DCN offset convs (1 as the official config; the lite recipe uses 0.1: "
+                        "from scratch, the vehicle side's offsets otherwise run off the feature map)")
     p.add_argument("--clip", type=float, default=35.0, help="max L2 norm of the gradient")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--device", choices=DEVICE_CHOICES, default="auto")
@@ -175,6 +178,11 @@ def resume_from(r: "Run") -> tuple[int, int, int]:
         diff = sorted(k for k, v in ck_cfg.to_dict().items() if r.cfg.to_dict()[k] != v)
         raise ValueError(f"{path}: config differs from this run's in {diff}; resume with the same --preset/--variant/--set")
     r.model.load_state_dict(state)
+    saved = [g.get("name") for g in extra["optimizer"]["param_groups"]]
+    here = [g["name"] for g in r.opt.param_groups]
+    if saved != here:
+        raise ValueError(f"{path}: its optimizer has parameter groups {saved}, this run {here} (checkpoints from "
+                         "before the DCN offset group cannot be resumed); start a new --out")
     r.opt.load_state_dict(extra["optimizer"])
     r.sched.load_state_dict(extra["scheduler"])
     if r.scaler is not None and extra.get("scaler"):
@@ -242,7 +250,7 @@ def setup_run(args) -> tuple[Run, int]:
     if world > 1:  # find_unused_parameters as the official config (§1)
         ddp = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
                                                   find_unused_parameters=True)
-    opt = make_optimizer(model, args.lr, args.weight_decay, args.backbone_lr_mult)
+    opt = make_optimizer(model, args.lr, args.weight_decay, args.backbone_lr_mult, args.dcn_offset_lr_mult)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones(args.epochs), gamma=0.1)
     return Run(args, cfg, ds, model, ddp, opt, sched, make_grad_scaler(device, amp), device, amp, rank, world,
                Path(args.out), steps_per_epoch, total if args.max_steps is None else min(args.max_steps, total)), len(pairs)

@@ -24,15 +24,25 @@ def milestones(epochs: int) -> list[int]:
     return [max(1, round(m * epochs / OFFICIAL_EPOCHS)) for m in OFFICIAL_MILESTONES]
 
 
-def make_optimizer(model: nn.Module, lr: float, weight_decay: float, backbone_lr_mult: float) -> torch.optim.AdamW:
+def make_optimizer(model: nn.Module, lr: float, weight_decay: float, backbone_lr_mult: float,
+                   dcn_offset_lr_mult: float = 1.0) -> torch.optim.AdamW:
     """AdamW; parameters whose name contains 'backbone' get lr x backbone_lr_mult (mmcv custom_keys,
-    decay_mult 1.0: every parameter, biases and norms included, keeps weight decay, §1). Frozen ones are left out."""
-    backbone, rest = [], []
+    decay_mult 1.0: every parameter, biases and norms included, keeps weight decay, §1). The offset convs of
+    the DCNs (`...dcn.conv_offset.*`) get lr x dcn_offset_lr_mult (mmcv's `dcn_offset_lr_mult`; the official
+    config leaves it at 1). Frozen parameters are left out."""
+    backbone, offsets, rest = [], [], []
     for name, p in model.named_parameters():
-        if p.requires_grad:
-            (backbone if "backbone" in name else rest).append(p)
+        if not p.requires_grad:
+            continue
+        if "backbone" in name:
+            backbone.append(p)
+        elif ".conv_offset." in name:
+            offsets.append(p)
+        else:
+            rest.append(p)
     groups = [{"params": rest, "lr": lr, "name": "default"},
-              {"params": backbone, "lr": lr * backbone_lr_mult, "name": "backbone"}]
+              {"params": backbone, "lr": lr * backbone_lr_mult, "name": "backbone"},
+              {"params": offsets, "lr": lr * dcn_offset_lr_mult, "name": "dcn_offset"}]
     return torch.optim.AdamW([g for g in groups if g["params"]], lr=lr, weight_decay=weight_decay)
 
 

@@ -93,3 +93,26 @@ def test_bad_offset_shape_is_one_clear_error():
     x, w = torch.zeros(1, 2, 4, 4), torch.zeros(3, 2, 3, 3)
     with pytest.raises(ValueError, match=r"\(1, 18, 4, 4\)"):
         deform_conv2d(x, torch.zeros(1, 18, 3, 3), w)
+
+
+def test_offset_magnitudes_reads_what_each_dcn_samples():
+    """bench/dcn_offsets.py: zero-initialised offsets read 0 px; a bias of 2.5 on one DCN's offset conv reads
+    2.5 px there (and only there), with that DCN's input map size."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from dcn_offsets import offset_magnitudes
+
+    from emiff_core.model.mca import MFC
+    torch.manual_seed(0)
+    mfc = MFC(8).eval()
+    feats = [torch.randn(1, 8, 16 >> l, 24 >> l) for l in range(4)]
+    stats = offset_magnitudes(mfc, lambda: mfc(feats))
+    assert sorted(stats) == [f"dcn.{l}.dcn" for l in range(4)]
+    assert all(mean == 0.0 and mx == 0.0 for mean, mx, _ in stats.values())
+    assert [hw for _, _, hw in stats.values()] == [(16, 24), (8, 12), (4, 6), (2, 3)]
+    with torch.no_grad():
+        mfc.dcn[2].dcn.conv_offset.bias.fill_(-2.5)
+    stats = offset_magnitudes(mfc, lambda: mfc(feats))
+    assert stats["dcn.2.dcn"][:2] == pytest.approx((2.5, 2.5))
+    assert stats["dcn.1.dcn"][:2] == (0.0, 0.0)

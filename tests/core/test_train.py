@@ -17,7 +17,7 @@ from emiff_core.infer import predict_split
 from emiff_core.model.config import resolve
 from emiff_core.train import main as train_main
 from emiff_core.train import state_hash
-from emiff_core.train_loop import make_model, milestones
+from emiff_core.train_loop import make_model, make_optimizer, milestones
 
 # small images keep a tiny step well under a second; the config (and so the checkpoint) records them
 SMALL = ["--set", "image_size=[128,72]", "--set", "train_scales=[[120,68],[136,76]]"]
@@ -43,6 +43,26 @@ def _losses(out):
 
 def test_milestones_scale_with_epochs():
     assert milestones(12) == [8, 11] and milestones(24) == [16, 22] and milestones(2) == [1, 2]
+
+
+def test_dcn_offsets_get_their_own_learning_rate():
+    model = make_model(resolve("tiny"))
+    opt = make_optimizer(model, lr=1e-3, weight_decay=1e-4, backbone_lr_mult=0.5, dcn_offset_lr_mult=0.1)
+    groups = {g["name"]: g for g in opt.param_groups}
+    assert groups["default"]["lr"] == pytest.approx(1e-3)
+    assert groups["backbone"]["lr"] == pytest.approx(5e-4)
+    assert groups["dcn_offset"]["lr"] == pytest.approx(1e-4)
+    names = {id(p): n for n, p in model.named_parameters()}
+    offset_names = sorted(names[id(p)] for p in groups["dcn_offset"]["params"])
+    # 4 DCNs in each MFC (vehicle and infrastructure), a weight and a bias each
+    assert len(offset_names) == 16 and all(".conv_offset." in n for n in offset_names)
+    assert not any(".conv_offset." in names[id(p)] for p in groups["default"]["params"] + groups["backbone"]["params"])
+    # every trainable parameter is in exactly one group
+    grouped = [id(p) for g in opt.param_groups for p in g["params"]]
+    assert sorted(grouped) == sorted(id(p) for p in model.parameters() if p.requires_grad)
+    # emiff_b has no DCN: no empty third group, so its optimizer is the one it always had
+    assert [g["name"] for g in make_optimizer(make_model(resolve("tiny", "emiff_b")), 1e-3, 1e-4, 0.5, 0.1).param_groups] \
+        == ["default", "backbone"]
 
 
 def test_resume_continues_the_same_loss_curve(data_root, tmp_path):

@@ -61,8 +61,8 @@ def test_dcn_offsets_get_their_own_learning_rate():
     grouped = [id(p) for g in opt.param_groups for p in g["params"]]
     assert sorted(grouped) == sorted(id(p) for p in model.parameters() if p.requires_grad)
     # emiff_b has no DCN: no empty third group, so its optimizer is the one it always had
-    assert [g["name"] for g in make_optimizer(make_model(resolve("tiny", "emiff_b")), 1e-3, 1e-4, 0.5, 0.1).param_groups] \
-        == ["default", "backbone"]
+    b_opt = make_optimizer(make_model(resolve("tiny", "emiff_b")), 1e-3, 1e-4, 0.5, 0.1)
+    assert [g["name"] for g in b_opt.param_groups] == ["default", "backbone"]
 
 
 def test_resume_continues_the_same_loss_curve(data_root, tmp_path):

@@ -163,3 +163,23 @@ def test_sigterm_saves_last_checkpoint_at_a_step(data_root, tmp_path):
     steps = [json.loads(x)["step"] for x in metrics.read_text().splitlines()]
     _, _, extra = load_checkpoint(out / "last.pt")
     assert 1 <= extra["step"] == steps[-1] < 100 and steps == list(range(1, len(steps) + 1))
+
+
+def test_resume_refuses_a_checkpoint_with_other_parameter_groups(data_root, tmp_path, capsys):
+    """A run saved before the DCN offset group existed has two groups; resuming it is one clear line, and the
+    checkpoint is left as it was."""
+    out = tmp_path / "old"
+    assert train_main(_args(data_root, out, "--max-steps", "1")) == 0
+    path = out / "last.pt"
+    blob = torch.load(path, weights_only=True)
+    groups = blob["extra"]["optimizer"]["param_groups"]
+    offset = next(g for g in groups if g["name"] == "dcn_offset")
+    groups[0]["params"] += offset["params"]                      # the old layout: offsets in the default group
+    groups.remove(offset)
+    torch.save(blob, path)
+    before = path.read_bytes()
+    capsys.readouterr()
+    assert train_main(_args(data_root, out, "--resume", "--max-steps", "2")) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(path) in err[0] and "'dcn_offset'" in err[0] and "new --out" in err[0], err
+    assert path.read_bytes() == before

@@ -31,8 +31,7 @@ def train(variant: str, a) -> Path:
     cmd = emiff("train", "--preset", "lite", "--variant", variant, "--data", str(a.data), "--split", "train",
                 "--out", str(out), "--epochs", str(a.epochs), "--repeat", "1", "--batch-size", "2",
                 "--lr", "1e-3", "--backbone-lr-mult", "1.0", "--dcn-offset-lr-mult", "0.1", "--workers", "1",
-                "--device", "cpu",
-                "--seed", "0", "--log-every", "50")
+                "--device", "cpu", "--seed", "0", "--log-every", "50")
     if a.threads:
         cmd += ["--threads", str(a.threads)]
     if a.max_steps:

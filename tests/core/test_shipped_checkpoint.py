@@ -14,10 +14,10 @@ from emiff_cli.eval_cmd import score
 from replay.synthetic.cli import generate
 
 # AP_BEV@0.5 overall (percent, DAIR protocol) on the 10 unseen pairs below must reach this. The shipped
-# model scored 11.91 there when it was committed (39.40 on the 180-pair val split, MAKING.md; the 10 pairs
-# are one scene, so the number swings between models: the previous checkpoint scored 19.35 here and 33.84
-# on val). An untrained lite model, even with every box kept (score_thr 0), scores 0.0: the test checks
-# that too, so the floor is one a random model cannot reach, with room for another CPU's rounding.
+# model scored 11.19 there when it was committed (40.22 on the 180-pair val split, MAKING.md; the 10 pairs
+# are one scene, so the number swings between models: earlier checkpoints scored 11.91 and 19.35 here and
+# 39.44 and 33.84 on val). An untrained lite model, even with every box kept (score_thr 0), scores 0.0: the
+# test checks that too, so the floor is one a random model cannot reach, with room for another CPU's rounding.
 FLOOR_AP_BEV = 10.0
 
 

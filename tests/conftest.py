@@ -17,7 +17,11 @@ from msg_codec.ros_env import ros_env  # noqa: E402
 
 # One random offset per pytest run, then consecutive ids per test: two suites running at once on one
 # machine are unlikely to share a domain, and one suite never reuses an id.
-_DOMAIN_IDS = iter((random.Random(os.getpid()).randrange(101) + i) % 101 + 1 for i in range(10**6))
+# EMIFF_TEST_DOMAIN_BASE (1..101) pins the first id, for developers running several suites side by side.
+_FIRST = int(os.environ.get("EMIFF_TEST_DOMAIN_BASE", 0)) - 1
+if not 0 <= _FIRST <= 100:
+    _FIRST = random.Random(os.getpid()).randrange(101)
+_DOMAIN_IDS = iter((_FIRST + i) % 101 + 1 for i in range(10**6))
 
 
 @pytest.fixture

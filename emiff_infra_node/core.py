@@ -51,6 +51,17 @@ def load_model(checkpoint: str, preset: str, device: str) -> tuple[ModelConfig, 
         raise SetupError(str(e)) from None
 
 
+def load_signer(key_file: str):
+    """Parameter sign_key: '' -> None (unsigned frames), else a msg_codec.signing.Signer."""
+    if not key_file:
+        return None
+    from msg_codec.signing import KeyFileError, Signer
+    try:
+        return Signer(key_file)
+    except KeyFileError as e:
+        raise SetupError(f"parameter sign_key: {e}") from None
+
+
 @dataclass(frozen=True)
 class InfraInput:
     """One complete infrastructure frame (image + camera_info + pose, equal stamps)."""

@@ -21,13 +21,15 @@ from msg_codec.errors import CodecError
 from msg_codec.feature_frame import frame_to_msg
 from msg_codec.sync import ExactTimeSync
 from msg_codec.qos import DIAGNOSTICS, FEATURE, SENSOR_SUB
+from msg_codec.rate_log import RateLimitedLog
 
 NAME = "emiff_infra_node"
 FRAME_ID = "infrastructure_camera"
 PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "wire": "fp32", "zstd": False, "threads": 0,
           "sync_queue": 10, "image_topic": "/infrastructure/camera/image/compressed",
           "camera_info_topic": "/infrastructure/camera/camera_info", "pose_topic": "/infrastructure/camera/pose",
-          "feature_topic": "/infrastructure/emiff/feature", "diagnostics_topic": "/diagnostics"}
+          "feature_topic": "/infrastructure/emiff/feature", "diagnostics_topic": "/diagnostics",
+          "sign_key": ""}   # '' = unsigned frames; a PEM file from `emiff keygen`: every frame signed (msg_codec/signing.py)
 
 
 class InfraNode(Node):
@@ -38,6 +40,10 @@ class InfraNode(Node):
             import torch
             torch.set_num_threads(p["threads"])
         self.wire = core.parse_wire(p["wire"], p["zstd"])
+        self.signer = core.load_signer(p["sign_key"])
+        self.errors = RateLimitedLog(self.get_logger().error)
+        self.warnings = RateLimitedLog(self.get_logger().warning)
+        self.frames_failed = 0
         self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"])
         self.sync = ExactTimeSync(("image", "info", "pose"), queue_size=p["sync_queue"])
         self.seq = 0
@@ -51,19 +57,27 @@ class InfraNode(Node):
                                 ("image", CompressedImage, p["image_topic"])):
             self.create_subscription(cls, topic, lambda msg, key=key: self.on_input(key, msg), SENSOR_SUB)
         self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} wire {self.wire.format} "
-                               f"on {p['device']}; {p['image_topic']} -> {p['feature_topic']}")
+                               f"({'signed' if self.signer else 'unsigned'}) on {p['device']}; {p['image_topic']} -> {p['feature_topic']}")
 
     def on_input(self, key: str, msg) -> None:
         t0 = time.perf_counter()
+        try:
+            self._on_input(key, msg, t0)
+        except Exception as e:  # noqa: BLE001 - any failure on one input costs that frame, never the process
+            self.frames_failed += 1
+            self.errors("frame", f"input on {key} at stamp {stamp_to_ns(msg.header.stamp)} skipped "
+                                 f"({self.frames_failed} failed so far): {type(e).__name__}: {e}")
+        self.busy_s += time.perf_counter() - t0
+
+    def _on_input(self, key: str, msg, t0: float) -> None:
         done = self.sync.add(key, stamp_to_ns(msg.header.stamp), msg)
         for stamp, had in self.sync.last_dropped:
-            self.get_logger().warning(f"dropped incomplete frame at stamp {stamp} (had {', '.join(had)}; "
+            self.warnings("dropped", f"dropped incomplete frame at stamp {stamp} (had {', '.join(had)}; "
                                       f"{self.sync.dropped} dropped so far)")
         if done is not None:
             self.on_frame(done, t0)
         else:
             self.io_s += time.perf_counter() - t0
-        self.busy_s += time.perf_counter() - t0
 
     def on_frame(self, m, t0: float) -> None:
         try:
@@ -71,13 +85,19 @@ class InfraNode(Node):
             inp = core.InfraInput(bytes(m["image"].data), K, (w, h), pose_to_T(m["pose"]), m.stamp_ns)
             out = core.run_infra(self.cfg, self.model, inp, self.seq, self.wire)
         except (CodecError, ValueError) as e:  # a bad camera message or image: skip the frame, stay up
-            self.get_logger().error(f"frame at stamp {m.stamp_ns} skipped: {type(e).__name__}: {e}")
+            self.frames_failed += 1
+            self.errors("frame", f"frame at stamp {m.stamp_ns} skipped ({self.frames_failed} failed so far): "
+                                 f"{type(e).__name__}: {e}")
             return
-        self.pub.publish(frame_to_msg(out.frame, m.stamp_ns, FRAME_ID, self.wire.format))
+        data, fmt = out.frame, self.wire.format
+        if self.signer is not None:
+            data, fmt = self.signer.sign(data, fmt)
+        self.pub.publish(frame_to_msg(data, m.stamp_ns, FRAME_ID, fmt))
         self.seq += 1
         self.model_s += out.model_ms / 1e3
-        values = {**out.timings_ms, "payload_bytes": out.payload_bytes, "frame_bytes": len(out.frame),
-                  "seq": self.seq - 1, "dropped": self.sync.dropped, "frame_ms": 1e3 * (time.perf_counter() - t0),
+        values = {**out.timings_ms, "payload_bytes": out.payload_bytes, "frame_bytes": len(data),
+                  "signature_bytes": len(data) - len(out.frame), "seq": self.seq - 1, "dropped": self.sync.dropped,
+                  "frames_failed": self.frames_failed, "frame_ms": 1e3 * (time.perf_counter() - t0),
                   "busy_s": self.busy_s, "model_s": self.model_s, "io_s": self.io_s}
         t_diag = time.perf_counter()
         self.diag.publish(diagnostic_array(m.stamp_ns, NAME, Level.OK, "feature sent", values, FRAME_ID))

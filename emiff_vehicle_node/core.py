@@ -9,7 +9,7 @@ model's float32 views hold well (emiff_core/model/views.py).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -73,6 +73,8 @@ def decode_feature(data: bytes, cfg: ModelConfig, limits: Limits = Limits()) -> 
     if w0 < 1 or h0 < 1:
         raise FeatureMismatch(f"feature image_wh {fr.image_wh}: expected a positive image size")
     w, h = keep_ratio_size(w0, h0, tuple(cfg.image_size))
+    if w < 1 or h < 1:
+        raise FeatureMismatch(f"feature image_wh {fr.image_wh} resizes to {w}x{h}: expected both sides >= 1 pixel")
     pad = padded_size(h, w, cfg.pad_divisor)
     want = expected_shape(cfg, pad)
     if tuple(fr.pad_hw) != pad or t.shape[1:] != want:
@@ -80,6 +82,31 @@ def decode_feature(data: bytes, cfg: ModelConfig, limits: Limits = Limits()) -> 
                               f"preset {cfg.preset!r} gives pad_hw {pad} and tensor {want} (same preset on both nodes?)")
     return InfraFeature(t, fr.K, tuple(fr.scale_wh), w, pad, fr.T_world_cam, int(fr.stamp_ns),
                         len(data) - HEADER_SIZE - CRC_SIZE, len(data))
+
+
+def load_verifier(trusted_keys: str, window_ms: float):
+    """Parameters trusted_keys ('' = accept unsigned; else comma-separated .pub files) and replay_window_ms."""
+    if not trusted_keys.strip():
+        return None
+    from msg_codec.signing import KeyFileError, Verifier, load_public_keys
+    if not window_ms > 0:
+        raise SetupError(f"parameter replay_window_ms {window_ms}: expected a positive number of milliseconds")
+    try:
+        keys = load_public_keys([f.strip() for f in trusted_keys.split(",") if f.strip()])
+    except KeyFileError as e:
+        raise SetupError(f"parameter trusted_keys: {e}") from None
+    return Verifier(keys, int(window_ms * 1e6))
+
+
+def decode_feature_msg(fmt: str, data: bytes, cfg: ModelConfig, verifier=None) -> InfraFeature:
+    """A feature message (format, data): signature checked first when `verifier` is set, then decode_feature,
+    then the replay window (a frame is admitted only once it decoded). frame_bytes counts the signature."""
+    if verifier is None:
+        return decode_feature(data, cfg)
+    frame, kid = verifier.verify(data, fmt)
+    feature = decode_feature(frame, cfg)
+    verifier.admit(kid, feature.stamp_ns)
+    return replace(feature, frame_bytes=len(data))
 
 
 def view_batch(K: np.ndarray, E: np.ndarray, scale_wh, img_w: int, pad_hw, device) -> ViewBatch:

@@ -4,7 +4,10 @@ A thin rclpy shell (STYLE.md §9) around core.py and pairing.py. Two callback gr
 `io` (subscriptions, the pairing timer: short) and `compute` (the model), so features keep arriving and
 wait_ms deadlines are kept while a frame runs; frames leave the pairing in order and the compute callback
 runs them in that order: exactly one detections message per vehicle frame, stamp = vehicle image stamp.
-A bad feature costs one error line and is dropped; its frame then runs vehicle-only.
+A bad feature costs one error line and is dropped; its frame then runs vehicle-only. Any failure while handling
+one input or one frame costs that frame (error lines are rate-limited, with a count): a frame that fails
+(undecodable image, insane camera or pose, a model exception) still gets its detections message (no boxes) and
+an ERROR status in /diagnostics (`frames_failed`), never a vehicle-only one.
 """
 from __future__ import annotations
 
@@ -23,11 +26,11 @@ from emiff_vehicle_node import core
 from emiff_vehicle_node.pairing import Pairing
 from msg_codec.camera import camera_info_arrays, pose_to_T, stamp_to_ns
 from msg_codec.diagnostics import Level, diagnostic_array
-from msg_codec.errors import CodecError
 from msg_codec.feature_frame import msg_to_frame_bytes
 from msg_codec.markers import boxes_to_marker_array
 from msg_codec.sync import ExactTimeSync
 from msg_codec.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_SUB
+from msg_codec.rate_log import RateLimitedLog
 
 NAME = "emiff_vehicle_node"
 FRAME_ID = "vehicle_lidar"
@@ -38,7 +41,10 @@ PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "max_age_ms": 200.0, 
           "sync_queue": 10, "image_topic": "/vehicle/camera/image/compressed",
           "camera_info_topic": "/vehicle/camera/camera_info", "camera_pose_topic": "/vehicle/camera/pose",
           "pose_topic": "/vehicle/pose", "feature_topic": "/infrastructure/emiff/feature",
-          "detections_topic": "/vehicle/emiff/detections", "diagnostics_topic": "/diagnostics"}
+          "detections_topic": "/vehicle/emiff/detections", "diagnostics_topic": "/diagnostics",
+          # '' = accept unsigned features; else comma-separated public key files: only features signed by one of
+          # them, not older than replay_window_ms behind the newest from that key, each stamp once
+          "trusted_keys": "", "replay_window_ms": 2000.0}
 
 
 class VehicleNode(Node):
@@ -52,7 +58,11 @@ class VehicleNode(Node):
         self.sync = ExactTimeSync(("image", "info", "cam_pose", "pose"), queue_size=p["sync_queue"])
         self.pairing = Pairing(p["max_age_ms"], p["wait_ms"])
         self.jobs: deque = deque()
-        self.counts = {"frames_fused": 0, "frames_vehicle_only": 0, "bad_features": 0}
+        self.verifier = core.load_verifier(p["trusted_keys"], p["replay_window_ms"])
+        self.errors = RateLimitedLog(self.get_logger().error)
+        self.warnings = RateLimitedLog(self.get_logger().warning)
+        self.counts = {"frames_fused": 0, "frames_vehicle_only": 0, "frames_failed": 0, "bad_features": 0,
+                       "bad_inputs": 0}
         self.io_s = self.compute_s = self.model_s = 0.0   # seconds in io / compute callbacks, in the model call
         io, compute = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
         self.det_pub = self.create_publisher(MarkerArray, p["detections_topic"], DETECTIONS)
@@ -69,24 +79,32 @@ class VehicleNode(Node):
 
     def on_input(self, key: str, msg) -> None:
         t0 = time.perf_counter()
+        try:
+            self._on_input(key, msg)
+        except Exception as e:  # noqa: BLE001 - any failure on one input costs that input, never the process
+            self.counts["bad_inputs"] += 1
+            self.errors("input", f"input on {key} dropped ({self.counts['bad_inputs']} so far): {type(e).__name__}: {e}")
+        self.io_s += time.perf_counter() - t0
+
+    def _on_input(self, key: str, msg) -> None:
         done = self.sync.add(key, stamp_to_ns(msg.header.stamp), msg)
         for stamp, had in self.sync.last_dropped:
-            self.get_logger().warning(f"dropped incomplete vehicle frame at stamp {stamp} (had {', '.join(had)}; "
+            self.warnings("dropped", f"dropped incomplete vehicle frame at stamp {stamp} (had {', '.join(had)}; "
                                       f"{self.sync.dropped} dropped so far)")
         if done is not None:
             self.pairing.add_frame(done, done.stamp_ns, time.monotonic_ns())
             self.release()
-        self.io_s += time.perf_counter() - t0
 
     def on_feature(self, msg: CompressedImage) -> None:
         t0 = time.perf_counter()
         try:
-            feature = core.decode_feature(msg_to_frame_bytes(msg), self.cfg)
-        except (CodecError, core.FeatureMismatch) as e:
+            feature = core.decode_feature_msg(msg.format, msg_to_frame_bytes(msg), self.cfg, self.verifier)
+        except Exception as e:  # noqa: BLE001 - CodecError, FeatureMismatch, SignatureError, or anything else
             self.counts["bad_features"] += 1
             self.io_s += time.perf_counter() - t0
-            self.get_logger().error(f"bad feature message (stamp {stamp_to_ns(msg.header.stamp)}, {len(msg.data)} B, "
-                                    f"format {msg.format!r}) dropped: {type(e).__name__}: {e}")
+            self.errors("feature", f"bad feature message (stamp {stamp_to_ns(msg.header.stamp)}, {len(msg.data)} B, "
+                                   f"format {msg.format!r}) dropped ({self.counts['bad_features']} so far): "
+                                   f"{type(e).__name__}: {e}")
             return
         self.pairing.add_feature(feature.stamp_ns, feature)
         self.release()
@@ -101,7 +119,13 @@ class VehicleNode(Node):
 
     def on_compute(self) -> None:
         while self.jobs:
-            self.run(self.jobs.popleft())
+            job = self.jobs.popleft()
+            try:
+                self.run(job)
+            except Exception as e:  # noqa: BLE001 - e.g. boxes a marker cannot carry: this frame, not the node
+                self.counts["frames_failed"] += 1
+                self.errors("publish", f"vehicle frame at stamp {job.frame.stamp_ns}: output failed: "
+                                       f"{type(e).__name__}: {e}")
 
     def run(self, job) -> None:
         t0 = time.perf_counter()
@@ -111,13 +135,16 @@ class VehicleNode(Node):
             inp = core.VehicleInput(bytes(m["image"].data), K, pose_to_T(m["cam_pose"]), pose_to_T(m["pose"]), m.stamp_ns)
             out = core.run_vehicle(self.cfg, self.model, inp, feature)
             dets, values = out.detections, dict(out.timings_ms)
-        except (CodecError, ValueError, RuntimeError) as e:  # one bad frame: publish no boxes, stay up
-            self.get_logger().error(f"vehicle frame at stamp {m.stamp_ns} failed: {type(e).__name__}: {e}")
-            dets, values, feature = Detections.empty(), {"error": f"{type(e).__name__}: {e}"}, None
+            failed = None
+        except Exception as e:  # noqa: BLE001 - bad input or a model crash: this frame fails, the node stays up
+            failed = f"{type(e).__name__}: {e}"
+            self.errors("frame", f"vehicle frame at stamp {m.stamp_ns} failed ({self.counts['frames_failed'] + 1} "
+                                 f"so far): {failed}")
+            dets, values, feature = Detections.empty(), {"error": failed}, None
         self.det_pub.publish(boxes_to_marker_array(dets.boxes, dets.scores, m.stamp_ns, FRAME_ID, ns="car"))
         fused = feature is not None
         self.compute_s += time.perf_counter() - t0
-        self.counts["frames_fused" if fused else "frames_vehicle_only"] += 1
+        self.counts["frames_failed" if failed else "frames_fused" if fused else "frames_vehicle_only"] += 1
         self.model_s += values.get("model_ms", 0.0) / 1e3
         values.update(fused=int(fused), reason=job.reason, waited_ms=job.waited_ns / 1e6, boxes=len(dets),
                       feature_stamp_ns=feature.stamp_ns if fused else -1,
@@ -127,6 +154,7 @@ class VehicleNode(Node):
                       frame_ms=1e3 * (time.perf_counter() - t0), io_s=self.io_s, compute_s=self.compute_s,
                       model_s=self.model_s, **self.counts)
         t_diag = time.perf_counter()
-        self.diag.publish(diagnostic_array(m.stamp_ns, NAME, Level.OK if fused else Level.WARN,
-                                           "fused" if fused else "vehicle-only", values, FRAME_ID))
+        level, text = ((Level.ERROR, "error") if failed else (Level.OK, "fused") if fused
+                       else (Level.WARN, "vehicle-only"))
+        self.diag.publish(diagnostic_array(m.stamp_ns, NAME, level, text, values, FRAME_ID))
         self.io_s += time.perf_counter() - t_diag   # this diagnostics message: in the next frame's io_s

@@ -17,6 +17,10 @@ from msg_codec.errors import MessageFieldError
 
 NS_PER_S = 1_000_000_000
 _INT32 = (-2**31, 2**31 - 1)
+# What a node accepts from the wire (docs/reliability.md): positions within 10,000 km of the world origin
+# (DAIR-V2X world translations are thousands of metres), focal lengths and principal point within 1e6 pixels.
+MAX_POSITION_M = 1e7
+MAX_PIXELS = 1e6
 
 
 # ---- stamps ------------------------------------------------------------------------------------------------------
@@ -103,8 +107,8 @@ def pose_to_T(msg: PoseStamped) -> np.ndarray:
     """PoseStamped -> (4, 4) float64 (quaternion normalised; translation bit-exact)."""
     p, o = msg.pose.position, msg.pose.orientation
     t = np.array([p.x, p.y, p.z], dtype=np.float64)
-    if not np.isfinite(t).all():
-        raise MessageFieldError(f"pose position {t.tolist()}: expected finite values")
+    if not np.isfinite(t).all() or np.abs(t).max() > MAX_POSITION_M:
+        raise MessageFieldError(f"pose position {t.tolist()}: expected finite values within {MAX_POSITION_M:g} m")
     T = np.eye(4, dtype=np.float64)
     T[:3, :3] = quat_to_rotation(np.array([o.x, o.y, o.z, o.w]))
     T[:3, 3] = t
@@ -143,4 +147,10 @@ def camera_info_arrays(msg: CameraInfo) -> tuple[np.ndarray, np.ndarray, int, in
         raise MessageFieldError(f"CameraInfo k {K.ravel().tolist()} / d {D.tolist()}: expected finite values")
     if K[2, 2] == 0:
         raise MessageFieldError(f"CameraInfo k {K.ravel().tolist()}: all zero (uncalibrated camera)")
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if abs(K[2, 2] - 1) > 1e-6 or not (0 < fx <= MAX_PIXELS and 0 < fy <= MAX_PIXELS) or max(abs(cx), abs(cy)) > MAX_PIXELS:
+        raise MessageFieldError(f"CameraInfo k {K.ravel().tolist()}: expected fx, fy in (0, {MAX_PIXELS:g}], "
+                                f"|cx|, |cy| <= {MAX_PIXELS:g} and k[8] = 1")
+    if not (0 < msg.width and 0 < msg.height):
+        raise MessageFieldError(f"CameraInfo size {msg.width}x{msg.height}: expected a positive width and height")
     return K, D, int(msg.width), int(msg.height)

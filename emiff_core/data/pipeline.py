@@ -76,6 +76,9 @@ def _resize(bgr: np.ndarray, target: tuple[int, int], flip: bool) -> tuple[np.nd
     if flip:  # the official order flips before the resize (§1)
         bgr = cv2.flip(bgr, 1)
     w, h = keep_ratio_size(w0, h0, target)
+    if w < 1 or h < 1:  # a 1x3000 image would resize to width 0 and cv2.resize would raise
+        raise ImageError(f"image {w0}x{h0} resizes to {w}x{h} at target {tuple(target)}: "
+                         f"expected an aspect ratio that keeps both sides at least 1 pixel")
     return cv2.resize(bgr, (w, h), interpolation=cv2.INTER_LINEAR), (w / w0, h / h0)  # mmcv 'bilinear'
 
 

@@ -14,6 +14,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "convert": ("replay.convert", "DAIR-V2X-C folder -> MCAP of the replay topics"),
     "replay": ("replay.player", "publish an MCAP's topics with the recorded timing"),
     "record": ("replay.record", "record topics to an MCAP"),
+    "recover": ("replay.recover", "the messages of an unfinished MCAP (killed recorder) as a finalised one"),
     "topic": ("replay.topic_tools", "topic list|hz|bw|echo (the ros2 command is not on PyPI)"),
     "model": ("emiff_core.model.summary", "print a preset's shapes, parameters, MACs and transmitted bytes"),
     "train": ("emiff_core.train", "train a preset/variant on a DAIR-V2X-C folder"),

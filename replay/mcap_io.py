@@ -14,13 +14,12 @@ from __future__ import annotations
 import importlib
 import os
 import re
+import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
 
-from mcap.exceptions import McapError as _LibMcapError
-from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 _MSG_TYPE_RE = re.compile(r"^([a-z][a-z0-9_]*)/msg/([A-Z][A-Za-z0-9]*)$")
@@ -89,7 +88,10 @@ class McapWriter:
         w.write("/vehicle/pose", "geometry_msgs/msg/PoseStamped", cdr_bytes, log_time_ns)
     """
 
-    def __init__(self, path: str | os.PathLike, chunk_size: int = 4 * 1024 * 1024, library: str = "emiff"):
+    def __init__(self, path: str | os.PathLike, chunk_size: int = 4 * 1024 * 1024, library: str = "emiff",
+                 flush_s: float | None = None):
+        """flush_s: close the open chunk and fsync when the oldest unflushed message is that old (at the next
+        write or `maybe_flush` call): a recorder killed with kill -9 loses at most that much (replay/record.py)."""
         from msg_codec.schema import schema_text  # codec helper: ros2msg text with its dependencies
         self._schema_text = schema_text
         self.path = Path(path)
@@ -102,6 +104,8 @@ class McapWriter:
         self.counts: Counter[str] = Counter()       # messages per topic
         self.data_bytes: Counter[str] = Counter()   # CDR bytes per topic (before compression)
         self._closed = False
+        self.flush_s = flush_s
+        self._unflushed_since: float | None = None  # monotonic time of the oldest message not yet on disk
 
     def channel(self, topic: str, type_name: str) -> int:
         """Channel id of `topic`, registering its schema (once per type) and the channel on first use."""
@@ -127,6 +131,20 @@ class McapWriter:
                                  sequence=self.counts[topic] if sequence is None else int(sequence))
         self.counts[topic] += 1
         self.data_bytes[topic] += len(data)
+        if self._unflushed_since is None:
+            self._unflushed_since = time.monotonic()
+        self.maybe_flush()
+
+    def maybe_flush(self) -> bool:
+        """Flush (chunk, file, fsync) if flush_s is set and the oldest unflushed message is flush_s old."""
+        if self.flush_s is None or self._unflushed_since is None or self._closed:
+            return False
+        if time.monotonic() - self._unflushed_since < self.flush_s:
+            return False
+        self._writer.flush()
+        os.fsync(self._file.fileno())
+        self._unflushed_since = None
+        return True
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         bad = [k for k, v in data.items() if not isinstance(k, str) or not isinstance(v, str)]
@@ -183,63 +201,71 @@ class ChannelInfo:
     count: int
 
 
-def _open(path: str | os.PathLike):
-    path = Path(path)
-    if not path.is_file():
-        raise McapIOError(f"{path}: no such MCAP file")
-    return path, open(path, "rb")
-
-
 @dataclass(frozen=True)
 class McapSummary:
     channels: list[ChannelInfo]
     start_ns: int          # first and last log time of the file
     end_ns: int
+    note: str | None = None   # an unfinished file: how many messages were recovered (replay/mcap_read.py)
 
     def topic_types(self) -> dict[str, str]:
         return {c.topic: c.type_name for c in self.channels}
 
 
+def _walk(path, w=None, chunks: bool = True):
+    """replay.mcap_read.walk with its McapCorrupt as McapIOError (one line: file, record, offset, expected)."""
+    from replay.mcap_read import McapCorrupt, walk
+    try:
+        yield from walk(path, w, chunks)
+    except McapCorrupt as e:
+        raise McapIOError(str(e)) from None
+    except OSError as e:
+        raise McapIOError(f"{path}: cannot read ({e.strerror or e})") from None
+
+
 def read_summary(path: str | os.PathLike) -> McapSummary:
-    """Topics of an MCAP with their schema name and message count, and the log-time range (summary section)."""
-    path, f = _open(path)
-    with f:
-        try:
-            summary = make_reader(f).get_summary()
-        except (_LibMcapError, ValueError, EOFError) as e:
-            raise McapIOError(f"{path}: not a readable MCAP file ({e})") from e
-    if summary is None or summary.statistics is None:
-        raise McapIOError(f"{path}: MCAP has no summary statistics (was it finalised?)")
-    stats = summary.statistics
+    """Topics of an MCAP with their schema name and message count, and the log-time range, from a full
+    checked pass over the file (replay/mcap_read.py): a corrupt record raises McapIOError before anything is
+    used; an unfinished file (no summary) gives what could be recovered, with `note` saying how much."""
+    from replay.mcap_read import Walk
+    w = Walk(Path(path))
+    counts: Counter[int] = Counter()
+    t0 = t1 = None
+    for kind, *rest in _walk(path, w):
+        if kind == "message":
+            m = rest[2]
+            counts[m.channel_id] += 1
+            t0 = m.log_time if t0 is None else min(t0, m.log_time)
+            t1 = m.log_time if t1 is None else max(t1, m.log_time)
     channels = []
-    for cid, ch in sorted(summary.channels.items()):
-        schema = summary.schemas.get(ch.schema_id)
+    for cid, ch in sorted(w.channels.items()):
+        schema = w.schemas.get(ch.schema_id)
         if ch.message_encoding != "cdr" or schema is None or schema.encoding != "ros2msg":
             raise McapIOError(f"{path}: channel {ch.topic} is {ch.message_encoding}/"
                               f"{schema.encoding if schema else 'no schema'}, expected cdr/ros2msg")
-        channels.append(ChannelInfo(ch.topic, schema.name, int(stats.channel_message_counts.get(cid, 0))))
-    return McapSummary(channels, int(stats.message_start_time), int(stats.message_end_time))
+        channels.append(ChannelInfo(ch.topic, schema.name, int(counts.get(cid, 0))))
+    return McapSummary(channels, int(t0 or 0), int(t1 or 0), w.note)
 
 
-def iter_raw(path: str | os.PathLike, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
+def iter_raw(path: str | os.PathLike, topics: Iterable[str] | None = None,
+             notes: list[str] | None = None) -> Iterator[RawMessage]:
     """Messages in FILE order (the converter writes each pair's messages sorted by log time, pairs in
-    data_info order, so file order is the intended replay order)."""
-    path, f = _open(path)
-    topics = None if topics is None else list(topics)
-    with f:
-        try:
-            for schema, channel, message in make_reader(f).iter_messages(topics=topics, log_time_order=False):
-                yield RawMessage(channel.topic, schema.name if schema else "", message.log_time,
-                                 message.publish_time, message.sequence, message.data)
-        except (_LibMcapError, ValueError, EOFError) as e:
-            raise McapIOError(f"{path}: corrupt MCAP ({e})") from e
+    data_info order, so file order is the intended replay order), each chunk checked before its messages
+    come out. An unfinished file ends early; its recovery note is appended to `notes`."""
+    from replay.mcap_read import Walk
+    w = Walk(Path(path))
+    topics = None if topics is None else set(topics)
+    for kind, *rest in _walk(path, w):
+        if kind != "message":
+            continue
+        schema, channel, message = rest
+        if topics is None or channel.topic in topics:
+            yield RawMessage(channel.topic, schema.name if schema else "", message.log_time,
+                             message.publish_time, message.sequence, message.data)
+    if w.note is not None and notes is not None:
+        notes.append(w.note)
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
     """All metadata records of an MCAP by name (a later record of the same name wins)."""
-    path, f = _open(path)
-    with f:
-        try:
-            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
-        except (_LibMcapError, ValueError, EOFError) as e:
-            raise McapIOError(f"{path}: corrupt MCAP metadata ({e})") from e
+    return {rest[0].name: dict(rest[0].metadata) for kind, *rest in _walk(path, chunks=False) if kind == "metadata"}

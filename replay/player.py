@@ -144,7 +144,9 @@ class Player:
         from replay.mcap_io import read_metadata
         from msg_codec.qos import CLOCK, REPLAY_PUB
         self.node, self.path, self.opts, self.stop = node, path, opts, stop
-        self.summary = read_summary(path)
+        self.summary = read_summary(path)   # a full checked pass: a corrupt file fails before anything is published
+        if self.summary.note:
+            print(f"emiff replay: {self.summary.note}", file=sys.stderr, flush=True)
         types = self.summary.topic_types()
         missing = [t for t in (opts.topics or []) if t not in types]
         if missing:

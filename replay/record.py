@@ -5,6 +5,10 @@ msg_codec.schema. Subscriptions are raw (exact wire bytes, STYLE.md), with the p
 durability (msg_codec/qos.py). log_time = the message's stamp (header.stamp, or the first marker's for a
 MarkerArray, read from a deserialised copy) else the receive time; publish_time = receive time.
 The file is finalised on Ctrl-C/SIGTERM too: a recorder keeps what it got (OUT.partial, then rename).
+Killed without a chance to finalise (kill -9, power loss), OUT.partial holds every message older than
+FLUSH_S (the open chunk is closed and fsynced every FLUSH_S, checked at each message and every 50 ms):
+at most FLUSH_S + 50 ms of data (< 1 s) is lost. `emiff replay` / `emiff eval --mcap` read such a file and
+say how many messages they recovered; `emiff recover OUT.partial OUT.mcap` makes a finalised copy.
 
 Library use (the demo records inputs, features, detections and GT into one MCAP):
     writer = McapWriter(out); rec = Recorder(node, writer, topics)   # then spin node; writer.close()
@@ -21,6 +25,7 @@ from replay.mcap_io import McapIOError, McapWriter, exact_cdr, message_stamp_ns,
 
 # Nodes that are always present and never recorded unless named: discovery noise.
 _GRAPH_NOISE = ("/rosout", "/parameter_events")
+FLUSH_S = 0.5   # seconds of messages a recorder holds in memory at most (see the module docstring)
 
 
 class RecordError(Exception):
@@ -80,6 +85,11 @@ class Recorder:
                 self.counts[topic] += 1
         return on_message
 
+    def tick(self) -> None:
+        """Flush on the time bound while no message arrives (call it from the spin loop)."""
+        with self._lock:
+            self.writer.maybe_flush()
+
 
 def record(topics: list[str], out: str, duration_s: float | None = None, count: int | None = None,
            count_topic: str | None = None, discover_timeout_s: float = 10.0,
@@ -89,7 +99,7 @@ def record(topics: list[str], out: str, duration_s: float | None = None, count: 
     import rclpy
     stop = stop or threading.Event()
     node = rclpy.create_node("emiff_record")
-    writer = McapWriter(out, library="emiff record")
+    writer = McapWriter(out, library="emiff record", flush_s=FLUSH_S)
     try:
         try:
             rec = Recorder(node, writer, topics, discover_timeout_s, stop=stop)
@@ -102,6 +112,7 @@ def record(topics: list[str], out: str, duration_s: float | None = None, count: 
         watched = [count_topic] if count_topic else list(rec.types)
         while not stop.is_set():
             rclpy.spin_once(node, timeout_sec=0.05)
+            rec.tick()
             if t_end is not None and time.monotonic() >= t_end:
                 break
             if count is not None and all(rec.counts[t] >= count for t in watched):

@@ -11,12 +11,14 @@ with the pair's infrastructure stamp; 0 for a vehicle-only frame or when ab_from
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE
+from msg_codec.signing import SUFFIX as SIGNED_SUFFIX, TRAILER_SIZE
 from replay.convert import METADATA_PAIRS
 from replay.mcap_io import McapIOError, exact_cdr, iter_raw, msg_class, read_metadata
 
@@ -47,6 +49,7 @@ class Recording:
     pairs: list[list] = field(default_factory=list)              # the emiff.pairs rows
     duplicates: int = 0                                          # detections of a stamp seen before
     unknown: int = 0                                             # detections whose stamp is no pair's
+    notes: list[str] = field(default_factory=list)               # an unfinished file: what was recovered
 
 
 def pairs_table(path, pairs_from=None) -> list[list]:
@@ -74,7 +77,7 @@ def read_recording(path, pairs_from=None) -> Recording:
     rows = pairs_table(path, pairs_from)
     ids = {r[0]: r[1] for r in rows}
     rec, vdiag, seen = Recording([], pairs=rows), {}, set()
-    for m in iter_raw(path, [DETECTIONS, FEATURE, DIAGNOSTICS]):
+    for m in iter_raw(path, [DETECTIONS, FEATURE, DIAGNOSTICS], rec.notes):
         msg = deserialize_message(m.data, msg_class(m.type_name))
         if m.topic == DIAGNOSTICS:
             names = {s.name for s in msg.status}
@@ -85,7 +88,9 @@ def read_recording(path, pairs_from=None) -> Recording:
                 rec.infra_diag.append(diagnostic_values(msg, INFRA_NODE))
         elif m.topic == FEATURE:
             stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-            rec.features.setdefault(stamp, (len(msg.data) - HEADER_SIZE - CRC_SIZE, len(exact_cdr(m.data, type(msg)))))
+            sig = TRAILER_SIZE if msg.format.endswith(SIGNED_SUFFIX) else 0    # a signature is not payload
+            rec.features.setdefault(stamp, (len(msg.data) - HEADER_SIZE - CRC_SIZE - sig,
+                                            len(exact_cdr(m.data, type(msg)))))
         else:
             boxes, scores, stamp = marker_array_to_boxes(msg)
             if stamp not in ids:
@@ -114,6 +119,8 @@ def mcap_to_results(mcap_path, out_dir, ab_from_features: bool = True, pairs_fro
         rec = read_recording(mcap_path, pairs_from)
     except McapIOError as e:
         raise RecordResultsError(str(e)) from None
+    for note in rec.notes:
+        print(f"emiff: {note}", file=sys.stderr, flush=True)
     if not rec.frames:
         raise RecordResultsError(f"{mcap_path}: no {DETECTIONS} message with a known frame stamp "
                                  f"({rec.unknown} with unknown stamps)")

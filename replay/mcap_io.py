@@ -237,6 +237,9 @@ def read_summary(path: str | os.PathLike) -> McapSummary:
             counts[m.channel_id] += 1
             t0 = m.log_time if t0 is None else min(t0, m.log_time)
             t1 = m.log_time if t1 is None else max(t1, m.log_time)
+    if w.note is not None and w.messages == 0:
+        raise McapIOError(f"{path}: not a finalised MCAP and no complete message in its first "
+                          f"{w.end_offset} B; nothing to recover")
     channels = []
     for cid, ch in sorted(w.channels.items()):
         schema = w.schemas.get(ch.schema_id)

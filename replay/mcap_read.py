@@ -132,7 +132,8 @@ def walk(path: str | os.PathLike, w: Walk | None = None, chunks: bool = True) ->
         while True:
             raw = f.read(_HEAD.size)
             if len(raw) < _HEAD.size:
-                return _fail(w, "missing", offset, None, f"file ends {len(raw)} B into a record header")
+                why = "the file ends there" if not raw else f"the file ends {len(raw)} B into a record header"
+                return _fail(w, "missing", offset, None, f"expected a DataEnd record and a summary; {why}")
             op, n = _HEAD.unpack(raw)
             left = size - offset - _HEAD.size
             if n > left:

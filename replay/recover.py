@@ -28,6 +28,9 @@ def recover(src: Path, out: Path) -> tuple[int, str | None]:
             if schema is None:
                 raise McapIOError(f"{src}: channel {channel.topic} has no schema; expected a ros2msg schema")
             writer.write(channel.topic, schema.name, m.data, m.log_time, m.publish_time, m.sequence)
+    if w.messages == 0:
+        out.unlink(missing_ok=True)
+        raise McapIOError(f"{src}: no complete message in its first {w.end_offset} B; nothing to recover")
     return w.messages, w.note
 
 

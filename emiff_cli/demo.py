@@ -175,6 +175,11 @@ def run(a) -> dict:
     from emiff_cli.launch import Launcher, exit_status
     from emiff_core.data import load_pairs
     from replay.convert import convert
+    from msg_codec.shm_clean import clean_dead_segments
+    n_files, n_bytes = clean_dead_segments()   # what processes killed earlier left in /dev/shm
+    if n_files:
+        print(f"emiff demo: removed {n_files} shared-memory files of dead processes ({n_bytes / 1e6:.0f} MB)",
+              file=sys.stderr)
     out = a.out.resolve()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)

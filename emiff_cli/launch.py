@@ -1,7 +1,11 @@
 """Start several processes and stop them cleanly: the project's `ros2 launch` (spec/ros2_from_pypi.md §10).
 
 Each process gets its own session (Popen start_new_session=True), so a terminal Ctrl-C reaches only this
-launcher, which then stops the children itself in a known order. SIGINT/SIGTERM handlers only set a flag.
+launcher, which then stops the children itself in a known order. SIGINT/SIGTERM/SIGHUP handlers only set a
+flag (closing the terminal is a clean stop too). Signals go to the child's whole process group. Each child is
+started through a few lines of Python that set PR_SET_PDEATHSIG (prctl, through ctypes) to SIGTERM and then
+exec the command: if the launcher dies without stopping them (SIGKILL, a crash), the kernel sends every child
+SIGTERM, and the nodes and the recorder stop as on Ctrl-C (the recorder finalises its file).
 Shutdown starts on the flag or when any child exits: children are stopped in REVERSE start order, each
 SIGINT -> wait `int_grace_s` -> SIGTERM -> wait `term_grace_s` -> SIGKILL. The result is every child's
 exit code; `exit_status` is 0 only if each one is 0 or -SIGINT (a clean Ctrl-C).
@@ -32,6 +36,24 @@ class Proc:
     popen: subprocess.Popen | None = field(default=None, repr=False)
 
 
+# Run in the child before the real command (argv: launcher pid, command...): the parent-death signal survives
+# execve; if the launcher is already gone (getppid changed), stop at once rather than run orphaned.
+_DIE_WITH_PARENT = (
+    "import ctypes, os, signal, sys\n"
+    "libc = ctypes.CDLL(None, use_errno=True)\n"
+    "if libc.prctl(1, int(signal.SIGTERM), 0, 0, 0) != 0:\n"      # 1 = PR_SET_PDEATHSIG (linux/prctl.h)
+    "    sys.exit(f'prctl(PR_SET_PDEATHSIG) failed: errno {ctypes.get_errno()}')\n"
+    "if os.getppid() != int(sys.argv[1]):\n"
+    "    sys.exit('launcher already gone')\n"
+    "os.execvp(sys.argv[2], sys.argv[2:])\n")
+
+
+def die_with_parent(cmd: list[str]) -> list[str]:
+    """`cmd` wrapped so that the child gets SIGTERM when this process dies (Linux)."""
+    import sys
+    return [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), *cmd]
+
+
 def exit_status(codes: dict[str, int | None]) -> int:
     """0 if every child ended with 0 or by our SIGINT, else 1."""
     return 0 if all(c in (0, -signal.SIGINT) for c in codes.values()) else 1
@@ -52,7 +74,7 @@ class Launcher:
     def start(self, proc: Proc) -> None:
         out = open(proc.log, "ab") if proc.log is not None else None
         try:
-            proc.popen = subprocess.Popen(proc.cmd, env=proc.env, cwd=proc.cwd, stdout=out,
+            proc.popen = subprocess.Popen(die_with_parent(proc.cmd), env=proc.env, cwd=proc.cwd, stdout=out,
                                           stderr=subprocess.STDOUT if out else None, start_new_session=True)
         finally:
             if out is not None:
@@ -66,7 +88,7 @@ class Launcher:
         """Start every process, wait for the flag, any exit or `until()`, stop all; returns the exit codes."""
         old = {}
         if threading.current_thread() is threading.main_thread():
-            old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+            old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
         try:
             for proc in self.procs:
                 if self.stop.is_set():
@@ -92,7 +114,7 @@ class Launcher:
             for sig, grace in ((signal.SIGINT, self.int_grace_s), (signal.SIGTERM, self.term_grace_s),
                                (signal.SIGKILL, None)):
                 try:
-                    os.kill(p.pid, sig)
+                    os.killpg(p.pid, sig)    # the child's own session: its group id is its pid
                 except ProcessLookupError:
                     break
                 try:

@@ -48,6 +48,10 @@ class DemoError(Exception):
     """A step that failed; one line saying which and where its log is."""
 
 
+class CheckpointUsage(DemoError):
+    """--checkpoint / --preset that cannot work: exit 2 before any process starts."""
+
+
 def ensure_data(data: Path | None) -> Path:
     """The DAIR-V2X-C root: given, or the synthetic demo set in the cache (generated once)."""
     if data is not None:
@@ -67,9 +71,9 @@ def check_checkpoint(checkpoint: str, preset: str):
     try:
         cfg, _, _ = load_checkpoint(checkpoint or None)
     except CheckpointError as e:
-        raise DemoError(f"--checkpoint: {e}") from None
+        raise CheckpointUsage(f"--checkpoint: {e}") from None
     if preset and preset != cfg.preset:
-        raise DemoError(f"--preset {preset!r} does not match the checkpoint's preset {cfg.preset!r}")
+        raise CheckpointUsage(f"--preset {preset!r} does not match the checkpoint's preset {cfg.preset!r}")
     return cfg
 
 
@@ -222,6 +226,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("emiff demo: interrupted; every process was stopped", file=sys.stderr)
         return 130
+    except CheckpointUsage as e:
+        print(f"emiff demo: {e}", file=sys.stderr)
+        return 2
     except (DemoError, DatasetError, McapIOError, ValueError, OSError) as e:
         print(f"emiff demo: {e}", file=sys.stderr)
         return 1

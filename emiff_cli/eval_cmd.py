@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from emiff_core.checkpoint import CheckpointError
 from emiff_core.data import DatasetError, load_pairs
 from emiff_core.evaluate import BUCKETS, PROTOCOLS, THRESHOLDS, EvalError, Evaluator
 from emiff_core.results import ResultsError, read_results
@@ -61,7 +62,10 @@ def _source_dir(args) -> Path:
     kind = "checkpoint" if args.checkpoint is not None else "mcap"
     if kind == "checkpoint" and args.async_k:
         raise _Exit("emiff eval --checkpoint: predict_split runs VIC-Sync pairs only; drop --async-k", 2)
-    out = args.out if args.out is not None else Path(tempfile.mkdtemp(prefix=f"emiff_eval_{kind}_"))
+    if args.out is None:
+        args.temp_out = out = Path(tempfile.mkdtemp(prefix=f"emiff_eval_{kind}_"))   # removed if eval fails
+    else:
+        out = args.out
     print(f"writing result files to {out}")
     if kind == "checkpoint":
         from emiff_core.infer import predict_split
@@ -107,6 +111,15 @@ def _json_safe(obj):
     return None if isinstance(obj, float) and math.isnan(obj) else obj
 
 
+def _drop_temp(args) -> None:
+    """A failed eval leaves no temp folder of its own behind (a folder given with --out is the user's)."""
+    import shutil
+    tmp = getattr(args, "temp_out", None)
+    if tmp is not None:
+        shutil.rmtree(tmp, ignore_errors=True)
+        print(f"removed {tmp}")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
@@ -116,9 +129,15 @@ def main(argv: list[str] | None = None) -> int:
             raise _Exit(f"emiff eval: split {args.split!r} of {args.data} has no frames")
         res, ev, missing, extra = score(pairs, results, args.protocol)
     except _Exit as e:
+        _drop_temp(args)
         print(str(e), file=sys.stderr)
         return e.code
+    except CheckpointError as e:
+        _drop_temp(args)
+        print(f"emiff eval: {e}", file=sys.stderr)
+        return 2
     except (ResultsError, EvalError, DatasetError, OSError, ValueError) as e:
+        _drop_temp(args)
         print(f"emiff eval: {e}", file=sys.stderr)
         return 1
     print(f"{len(results)} result files; {missing} of {len(pairs)} split frames have none and are scored as "

@@ -38,9 +38,14 @@ def transmitted_bytes(f_T: Tensor, wire: str | tuple[str, str] | None) -> int:
 
 def load_model(checkpoint, device: torch.device, wire: str | None = None) -> EmiffDetector:
     """A detector from a checkpoint (weights_only), in eval mode on `device`. checkpoint None: the shipped default."""
+    from emiff_core.checkpoint import CheckpointError
     cfg, state, _ = load_checkpoint(checkpoint)
     model = EmiffDetector(cfg, wire=wire)
-    model.load_state_dict(state)
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as e:   # missing / unexpected / mis-shaped tensors
+        raise CheckpointError(f"{checkpoint or 'shipped checkpoint'}: weights do not fit the config "
+                              f"({' '.join(str(e).split())[:300]})") from None
     return model.to(device).eval()
 
 
@@ -90,9 +95,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-infra", action="store_true", help="score the vehicle-only fallback (f_T None, ab_cost 0)")
     p.add_argument("--limit", type=int, default=None)
     a = p.parse_args(argv)
+    from emiff_core.checkpoint import CheckpointError
     from emiff_core.data.errors import DatasetError
     try:
         out = predict_split(a.checkpoint, a.data, a.split, a.split_file, a.out, a.device, a.wire, a.no_infra, a.limit)
+    except CheckpointError as e:
+        print(f"emiff infer: {e}", file=sys.stderr)
+        return 2
     except (ValueError, OSError, DatasetError) as e:
         print(f"emiff infer: {e}", file=sys.stderr)
         return 1

@@ -184,6 +184,8 @@ def run(a) -> dict:
     if n_files:
         print(f"emiff demo: removed {n_files} shared-memory files of dead processes ({n_bytes / 1e6:.0f} MB)",
               file=sys.stderr)
+    from replay.out_path import check_output_dir
+    check_output_dir(a.out, datasets=[a.data] if a.data is not None else [])
     out = a.out.resolve()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from emiff_core.checkpoint import CheckpointError
+from replay.out_path import OutputPathError
 from emiff_core.data import DatasetError, load_pairs
 from emiff_core.evaluate import BUCKETS, PROTOCOLS, THRESHOLDS, EvalError, Evaluator
 from emiff_core.results import ResultsError, read_results
@@ -65,7 +66,8 @@ def _source_dir(args) -> Path:
     if args.out is None:
         args.temp_out = out = Path(tempfile.mkdtemp(prefix=f"emiff_eval_{kind}_"))   # removed if eval fails
     else:
-        out = args.out
+        from replay.out_path import check_output_dir
+        out = check_output_dir(args.out, datasets=[args.data] if args.data else [])
     print(f"writing result files to {out}")
     if kind == "checkpoint":
         from emiff_core.infer import predict_split
@@ -132,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         _drop_temp(args)
         print(str(e), file=sys.stderr)
         return e.code
-    except CheckpointError as e:
+    except (CheckpointError, OutputPathError) as e:
         _drop_temp(args)
         print(f"emiff eval: {e}", file=sys.stderr)
         return 2

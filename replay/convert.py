@@ -92,7 +92,13 @@ def convert(root: str | Path, out: str | Path, split: str = "all", split_file: s
     from replay.mcap_io import McapWriter
     from replay.progress import Progress
 
+    from emiff_core.data import DatasetError
+    from replay.out_path import check_output
+    check_output(out, inputs=[root], datasets=[root])
     pairs = load_pairs(root, split=split, split_file=split_file, async_k=async_k, limit=limit)
+    if not pairs:    # an empty split, ids missing from the data, every pair dropped by --async-k
+        raise DatasetError(Path(root) / "cooperative" / "data_info.json", f"split {split!r}",
+                           f"at least one pair (async_k {async_k})", "none")
     args = {"root": str(Path(root).resolve()), "split": split, "split_file": str(split_file or ""),
             "async_k": str(async_k), "limit": "" if limit is None else str(limit)}
     with McapWriter(out, library="emiff convert") as writer:
@@ -131,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     a = _parser().parse_args(argv)
     from emiff_core.data import DatasetError
     from replay.mcap_io import McapIOError
+    from replay.out_path import OutputPathError
     if a.limit is not None and a.limit < 1:
         print(f"emiff convert: --limit {a.limit}: expected a positive number of pairs", file=sys.stderr)
         return 2
@@ -139,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         writer = convert(a.root, a.out, a.split, a.split_file, a.async_k, a.limit, progress=not a.no_progress)
-    except DatasetError as e:
+    except (DatasetError, OutputPathError) as e:
         print(f"emiff convert: {e}", file=sys.stderr)
         return 2
     except McapIOError as e:

@@ -96,7 +96,11 @@ class McapWriter:
         self._schema_text = schema_text
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + ".partial")
-        self._file = open(self.partial, "wb")
+        try:
+            self._file = open(self.partial, "wb")
+        except OSError as e:
+            raise McapIOError(f"{self.path}: cannot write {self.partial.name} ({e.strerror or e}); "
+                              f"does the folder {self.path.parent} exist?") from None
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="ros2", library=library)
         self._schemas: dict[str, int] = {}
@@ -163,7 +167,11 @@ class McapWriter:
             os.fsync(self._file.fileno())
         finally:
             self._file.close()
-        os.replace(self.partial, self.path)
+        try:
+            os.replace(self.partial, self.path)
+        except OSError as e:   # e.g. OUT is a folder: leave no .partial behind
+            self.partial.unlink(missing_ok=True)
+            raise McapIOError(f"{self.path}: cannot rename {self.partial.name} to it ({e.strerror or e})") from None
         return self.path
 
     def abort(self) -> None:

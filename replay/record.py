@@ -144,6 +144,12 @@ def main(argv: list[str] | None = None) -> int:
         if v is not None and v <= 0:
             print(f"emiff record: {name} {v}: expected a positive number", file=sys.stderr)
             return 2
+    from replay.out_path import OutputPathError, check_output
+    try:
+        check_output(a.output, what="-o")
+    except OutputPathError as e:
+        print(f"emiff record: {e}", file=sys.stderr)
+        return 2
     from msg_codec.ros_env import init_tool
     stop = init_tool()  # SIGINT/SIGTERM set `stop`: finalise the file, exit 0
     import rclpy

@@ -40,8 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("output", type=Path, help="finalised MCAP to write (never the input)")
     a = p.parse_args(argv)
     from replay.mcap_io import McapIOError
-    if not a.output.parent.is_dir():
-        print(f"emiff recover: output folder {a.output.parent} does not exist; create it first", file=sys.stderr)
+    from replay.out_path import OutputPathError, check_output
+    try:
+        check_output(a.output, inputs=[a.input])
+    except OutputPathError as e:
+        print(f"emiff recover: {e}", file=sys.stderr)
         return 2
     try:
         n, note = recover(a.input, a.output)

@@ -55,7 +55,7 @@ def load_pairs(root: Path | str, split: str = "all", split_file: Path | str | No
     reader = _Reader(Path(root).absolute())
     wanted = None if split == "all" else cooperative_split_ids(resolve_split_file(root, split_file), split)
     coop_path = reader.coop_info_path
-    plans, dropped = [], 0
+    plans, dropped, seen = [], 0, {}
     for n, entry in enumerate(reader.coop_entries()):
         if limit is not None and len(plans) >= limit:
             break
@@ -69,6 +69,10 @@ def load_pairs(root: Path | str, split: str = "all", split_file: Path | str | No
         if used is None:
             dropped += 1
             continue
+        if vid in seen:                      # a pair listed twice would be replayed and scored twice
+            raise DatasetError(coop_path, where + "vehicle_image_path", "each vehicle frame once",
+                               f"{vid} again (first at [{seen[vid]}])")
+        seen[vid] = n
         plans.append((where, entry, vid, iid, used))
     if dropped:
         _log.info("VIC-Async-%d: dropped %d pairs (earlier infra frame before its batch start or missing)",
@@ -81,6 +85,7 @@ class _Reader:
 
     def __init__(self, root: Path):
         self.root = root
+        self.real_root = root.resolve()
         self.coop_info_path = root / COOP / "data_info.json"
         self._side_dir = {side: root / side for side in (VEHICLE, INFRA)}
         self._side_info = {side: d / "data_info.json" for side, d in self._side_dir.items()}
@@ -119,7 +124,12 @@ class _Reader:
         rel = text(field(entry, key, info, where), info, where + key)
         if not rel or rel.startswith(("/", "\\")) or ".." in rel.replace("\\", "/").split("/"):
             raise DatasetError(info, where + key, "a relative path inside the side folder", describe(rel))
-        return self._side_dir[side] / rel, f"{info.name} {where}{key}"
+        path = self._side_dir[side] / rel
+        real = path.resolve()
+        if not real.is_relative_to(self.real_root):    # a symlink that leaves the dataset: a local file would leak
+            raise DatasetError(info, where + key, f"a file inside the dataset root {self.real_root}",
+                               f"{rel} -> {real}")
+        return path, f"{info.name} {where}{key}"
 
     # ---- VIC-Async-k (spec §8) -------------------------------------------------------------------
     def async_infra_id(self, iid: str, k: int, origin_field: str) -> str | None:
@@ -190,10 +200,8 @@ class _Reader:
     def _camera(self, side: str, entry: dict, where: str, T_world_cam: np.ndarray) -> tuple[CameraCalib, Path]:
         K, D, size = self._intrinsics(side, entry, where)
         image, origin = self.side_file(side, entry, where, "image_path")
-        if size is None:
-            size = jpeg_size(image, origin)          # the SOF header, no decode
-        elif not image.is_file():
-            raise DatasetError(image, "(image)", f"an existing JPEG file (named by {origin})", "no such file")
+        header_size = jpeg_size(image, origin)     # always: the SOF header, no decode (a random file fails)
+        size = header_size if size is None else size
         # K and D are memoised per file and shared by pairs: hand each pair its own copy
         return CameraCalib(K=K.copy(), D=D.copy(), width=size[0], height=size[1], T_world_cam=T_world_cam), image
 

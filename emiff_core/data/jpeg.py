@@ -17,7 +17,9 @@ _MAX_SEGMENTS = 10_000
 
 
 def jpeg_size(path: Path, origin: str = "") -> tuple[int, int]:
-    """(width, height) of a JPEG file; DatasetError if it is missing or not a JPEG."""
+    """(width, height) of a JPEG file; DatasetError if it is missing, not a regular file or not a JPEG."""
+    from emiff_core.data.parse import check_regular
+    check_regular(path, "(image)", origin, "JPEG file")   # a FIFO would block the read forever
     try:
         f = open(path, "rb")
     except FileNotFoundError:

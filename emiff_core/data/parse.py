@@ -7,6 +7,8 @@ becomes a DatasetError naming both (errors.py).
 from __future__ import annotations
 
 import json
+import os
+import stat
 import math
 from pathlib import Path
 
@@ -48,22 +50,63 @@ def nested_shape(value: list) -> tuple[int, ...] | None:
     return (len(value),) + inner[0]
 
 
-def read_json(path: Path, origin: str = "") -> object:
-    """Parse one file; `origin` says who referred to it (shown when it is missing)."""
+MAX_JSON_BYTES = 512 * 2**20   # the largest DAIR-V2X-C data_info is ~10 MB
+MAX_INT_DIGITS = 20            # JSON integers: stamps in microseconds have 16 digits
+MAX_MAGNITUDE = 1e16           # any number; tighter ranges for stamps and poses below
+MAX_POSITION_M = 1e7           # translations of a pose (DAIR world coordinates are thousands of metres)
+MAX_STAMP_US = 4_102_444_800_000_000   # 2100-01-01: integer nanoseconds stay far inside int64
+
+
+def check_regular(path: Path, what: str, origin: str = "", kind: str = "file") -> None:
+    """A regular file (not a FIFO, device or folder), or a DatasetError; a missing one names who referred to it."""
     try:
-        with open(path, "rb") as f:
-            data = f.read()
+        st = os.stat(path)
     except FileNotFoundError:
-        raise DatasetError(path, "(file)", "an existing file" + (f" (named by {origin})" if origin else ""),
+        raise DatasetError(path, what, f"an existing {kind}" + (f" (named by {origin})" if origin else ""),
                            "no such file") from None
     except OSError as exc:
-        raise DatasetError(path, "(file)", "a readable file", exc.strerror or type(exc).__name__) from None
+        raise DatasetError(path, what, f"a readable {kind}", exc.strerror or type(exc).__name__) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise DatasetError(path, what, f"a regular {kind}", "a folder" if stat.S_ISDIR(st.st_mode) else
+                           "a FIFO, socket or device")
+
+
+def _json_int(digits: str) -> int:
+    if len(digits.lstrip("-")) > MAX_INT_DIGITS:
+        raise _JsonLimit(f"an integer of {len(digits.lstrip('-'))} digits (at most {MAX_INT_DIGITS})")
+    return int(digits)
+
+
+def _json_constant(name: str):
+    raise _JsonLimit(f"{name} (not JSON)")
+
+
+class _JsonLimit(ValueError):
+    pass
+
+
+def read_json(path: Path, origin: str = "") -> object:
+    """Parse one file; `origin` says who referred to it (shown when it is missing). Regular files only, at most
+    MAX_JSON_BYTES, integers of at most MAX_INT_DIGITS digits, no NaN/Infinity, nesting as deep as Python's
+    parser allows (a deeper file is one line, not a RecursionError)."""
+    check_regular(path, "(file)", origin)
     try:
-        return json.loads(data)
+        with open(path, "rb") as f:
+            data = f.read(MAX_JSON_BYTES + 1)
+    except OSError as exc:
+        raise DatasetError(path, "(file)", "a readable file", exc.strerror or type(exc).__name__) from None
+    if len(data) > MAX_JSON_BYTES:
+        raise DatasetError(path, "(file)", f"a JSON file of at most {MAX_JSON_BYTES} B", "a larger file")
+    try:
+        return json.loads(data, parse_int=_json_int, parse_constant=_json_constant)
     except json.JSONDecodeError as exc:
         raise DatasetError(path, "(json)", "valid JSON", f"{exc.msg} at line {exc.lineno} column {exc.colno}") from None
     except UnicodeDecodeError:
         raise DatasetError(path, "(json)", "UTF-8 JSON text", "undecodable bytes") from None
+    except _JsonLimit as exc:
+        raise DatasetError(path, "(json)", "numbers within the reader's limits", str(exc)) from None
+    except RecursionError:
+        raise DatasetError(path, "(json)", "JSON nested a few levels deep", "nesting too deep to parse") from None
 
 
 def read_json_list(path: Path, origin: str = "") -> list:
@@ -101,10 +144,10 @@ def number(value: object, path: Path, name: str) -> float:
         raise DatasetError(path, name, "a number", describe(value))
     try:
         out = float(value)
-    except ValueError:
-        raise DatasetError(path, name, "a number", describe(value)) from None
-    if not math.isfinite(out):
-        raise DatasetError(path, name, "a finite number", describe(value))
+    except (ValueError, OverflowError):
+        raise DatasetError(path, name, "a number", describe(value)[:80]) from None
+    if not math.isfinite(out) or abs(out) > MAX_MAGNITUDE:
+        raise DatasetError(path, name, f"a finite number of magnitude at most {MAX_MAGNITUDE:g}", describe(value)[:80])
     return out
 
 
@@ -199,20 +242,29 @@ def rigid(obj: object, path: Path, prefix: str = "") -> np.ndarray:
     """(4,4) map p' = R p + t from {"rotation": 3x3, "translation": 3x1}; R orthonormalised (rotation())."""
     R = rotation(field(obj, "rotation", path, prefix), path, prefix + "rotation")
     t = vector3(field(obj, "translation", path, prefix), path, prefix + "translation")
+    if np.abs(t).max() > MAX_POSITION_M:
+        raise DatasetError(path, prefix + "translation", f"metres within {MAX_POSITION_M:g} of the origin",
+                           describe(t.tolist()))
     return make_T(R, t)
 
 
 def stamp_us(value: object, path: Path, name: str) -> int:
     """Integer microseconds from a string or number ("1626247179676000")."""
-    if isinstance(value, str):
+    out = None
+    if isinstance(value, str) and len(value.strip()) <= MAX_INT_DIGITS:
         try:
-            return int(value.strip())
+            out = int(value.strip())
         except ValueError:
             pass  # "1626247179676000.0" and the like go through float() below
-    out = number(value, path, name)
-    if out != int(out):
-        raise DatasetError(path, name, "an integer timestamp in microseconds", describe(value))
-    return int(out)
+    if out is None:
+        f = number(value, path, name)
+        if f != int(f):
+            raise DatasetError(path, name, "an integer timestamp in microseconds", describe(value))
+        out = int(f)
+    if not 0 <= out <= MAX_STAMP_US:
+        raise DatasetError(path, name, f"a timestamp in microseconds in [0, {MAX_STAMP_US}] (before 2100)",
+                           describe(value)[:80])
+    return out
 
 
 def frame_id(rel_path: object, path: Path, name: str) -> str:

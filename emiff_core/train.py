@@ -366,6 +366,10 @@ def _save(r: Run, step: int, epoch: int, b: int) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from emiff_core.data.errors import DatasetError
+    for name, value in (("--epochs", args.epochs), ("--batch-size", args.batch_size), ("--repeat", args.repeat)):
+        if value < 1:   # 0 epochs would exit 0 with nothing written; batch size 0 a DataLoader traceback
+            print(f"emiff train: {name} {value}: expected an integer >= 1", file=sys.stderr)
+            return 2
     threads = torch.get_num_threads()
     try:
         return run(args)

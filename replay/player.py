@@ -80,20 +80,37 @@ class _Restamper:
         self.header_first = bool(fields) and fields[0] == ("header", "std_msgs/Header")
         self.markers = type_name == "visualization_msgs/msg/MarkerArray"
 
-    def __call__(self, data: bytes) -> tuple[bytes, int]:
-        """(restamped bytes, the stamp): the wall time is read as late as possible before publish."""
+    def __call__(self, data: bytes, stamp: int) -> tuple[bytes, int]:
+        """(bytes with header stamp(s) := stamp, stamp)."""
         if self.header_first:
-            stamp = time.time_ns()
             return restamp_cdr(data, stamp), stamp
         if self.markers:
             from rclpy.serialization import deserialize_message, serialize_message
             from msg_codec.camera import ns_to_stamp
             msg = deserialize_message(data, self.cls)
-            stamp = time.time_ns()
             for m in msg.markers:
                 m.header.stamp = ns_to_stamp(stamp)
             return serialize_message(msg), stamp
-        return data, time.time_ns()  # no stamp to rewrite
+        return data, stamp  # no stamp to rewrite
+
+
+class _FrameClock:
+    """--restamp: one wall-time stamp per recorded stamp, so that the messages of one frame (image, camera_info,
+    poses: equal stamps in the file) keep equal stamps and still pair exactly; read when the first of them goes
+    out. Remembers the last 256 recorded stamps."""
+
+    def __init__(self, keep: int = 256):
+        self._map: dict[tuple[int, int], int] = {}
+        self._keep = keep
+
+    def __call__(self, recorded_ns: tuple[int, int]) -> int:
+        """(pass, recorded stamp) -> the wall-time stamp of that frame in that pass."""
+        stamp = self._map.get(recorded_ns)
+        if stamp is None:
+            stamp = self._map[recorded_ns] = time.time_ns()
+            if len(self._map) > self._keep:
+                self._map.pop(next(iter(self._map)))
+        return stamp
 
 
 class _LockStep:
@@ -161,6 +178,10 @@ class Player:
         self.vehicle_stamps = _vehicle_stamps(pairs_meta, path)
         self.pubs = {t: node.create_publisher(msg_class(types[t]), t, REPLAY_PUB) for t in self.topics}
         self.restampers = {t: _Restamper(types[t]) for t in self.topics} if opts.restamp else {}
+        self.frame_clock = _FrameClock()
+        span_s = (self.summary.end_ns - self.summary.start_ns) / 1e9
+        if opts.start_s > span_s:
+            raise McapIOError(f"--start {opts.start_s:g} s: past the end of {path} (it spans {span_s:.3f} s)")
         self.clock_pub = None
         if opts.clock:
             from rosgraph_msgs.msg import Clock
@@ -278,7 +299,7 @@ class Player:
         """Publish the raw bytes (restamped when asked); returns the stamp that went out."""
         data, stamp = msg.data, msg.log_time_ns
         if self.opts.restamp:  # publish wall time: receivers measure latency against it
-            data, stamp = self.restampers[msg.topic](data)
+            data, stamp = self.restampers[msg.topic](data, self.frame_clock((self.stats.passes, msg.log_time_ns)))
         self.pubs[msg.topic].publish(data)
         self.stats.published[msg.topic] += 1
         return stamp
@@ -327,12 +348,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _options(a: argparse.Namespace) -> PlayOptions:
-    for name, value, ok in (("--rate", a.rate, a.rate > 0), ("--start", a.start, a.start >= 0),
+    for name, value, ok in (("--rate", a.rate, 1e-6 <= a.rate <= 1e9), ("--start", a.start, 0 <= a.start <= 1e9),
                             ("--limit", a.limit, a.limit is None or a.limit > 0),
                             ("--lock-timeout", a.lock_timeout, a.lock_timeout > 0),
                             ("--wait-subscribers", a.wait_subscribers, a.wait_subscribers >= 0)):
         if not ok:
-            raise ValueError(f"{name} {value}: expected a positive number")
+            raise ValueError(f"{name} {value}: expected a positive number (--rate in [1e-6, 1e9], --start at most 1e9 s)")
     return PlayOptions(rate=a.rate, loop=a.loop, start_s=a.start, limit=a.limit, clock=a.clock,
                        lock_step=a.lock_step, lock_type=a.lock_type, lock_timeout_s=a.lock_timeout,
                        wait_subscribers_s=a.wait_subscribers, topics=a.topics, restamp=a.restamp,

@@ -28,9 +28,9 @@ pytestmark = pytest.mark.ros
 @pytest.fixture(scope="module")
 def small_mcap(tmp_path_factory) -> Path:
     """3 pairs of tiny images (tests/core/dair_fixture.py), converted."""
-    root = tmp_path_factory.mktemp("dair")
+    root = tmp_path_factory.mktemp("dair") / "dair"
     write_dair_fixture(root)
-    out = root / "pairs.mcap"
+    out = root.parent / "pairs.mcap"      # never inside the dataset (emiff convert refuses that)
     assert conv.main([str(root), str(out), "--no-progress"]) == 0
     return out
 

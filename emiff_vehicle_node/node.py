@@ -17,6 +17,8 @@ from collections import deque
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.qos import QoSProfile
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage
 from visualization_msgs.msg import MarkerArray
@@ -37,6 +39,10 @@ FRAME_ID = "vehicle_lidar"
 # Pairing deadline check. Always on: cancelling a timer from a callback races with the multi-threaded
 # executor's wait ("timer is canceled" RCLError); an idle tick costs microseconds.
 TIMER_S = 0.01
+# Frames decided by the pairing and waiting for the model. Beyond this many the oldest is dropped (no detections
+# message for it), counted in /diagnostics frames_dropped_overload: memory and latency stay bounded under a burst.
+JOBS_MAX = 8
+INPUT_DEPTH = 100   # samples each input subscription holds (10 s of frames at 10 Hz)
 PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "max_age_ms": 200.0, "wait_ms": 300.0, "threads": 0,
           "sync_queue": 10, "image_topic": "/vehicle/camera/image/compressed",
           "camera_info_topic": "/vehicle/camera/camera_info", "camera_pose_topic": "/vehicle/camera/pose",
@@ -62,7 +68,7 @@ class VehicleNode(Node):
         self.errors = RateLimitedLog(self.get_logger().error)
         self.warnings = RateLimitedLog(self.get_logger().warning)
         self.counts = {"frames_fused": 0, "frames_vehicle_only": 0, "frames_failed": 0, "bad_features": 0,
-                       "bad_inputs": 0}
+                       "bad_inputs": 0, "frames_dropped_overload": 0}
         self.io_s = self.compute_s = self.model_s = 0.0   # seconds in io / compute callbacks, in the model call
         io, compute = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
         self.det_pub = self.create_publisher(MarkerArray, p["detections_topic"], DETECTIONS)
@@ -70,12 +76,24 @@ class VehicleNode(Node):
         self.kick = self.create_guard_condition(self.on_compute, compute)
         self.create_timer(TIMER_S, self.release, io)
         self.create_subscription(CompressedImage, p["feature_topic"], self.on_feature, FEATURE, callback_group=io)
+        # A burst is held in the readers (INPUT_DEPTH samples per topic) rather than overwritten there; what the
+        # middleware still loses (a writer's history overrun) is reported by the message_lost event and counted.
+        inputs = QoSProfile(history=SENSOR_SUB.history, depth=INPUT_DEPTH, reliability=SENSOR_SUB.reliability,
+                            durability=SENSOR_SUB.durability)
+        self.lost = {"image": 0, "info": 0, "cam_pose": 0, "pose": 0}
         for key, cls, topic in (("info", CameraInfo, p["camera_info_topic"]), ("cam_pose", PoseStamped, p["camera_pose_topic"]),
                                 ("pose", PoseStamped, p["pose_topic"]), ("image", CompressedImage, p["image_topic"])):
-            self.create_subscription(cls, topic, lambda msg, key=key: self.on_input(key, msg), SENSOR_SUB,
-                                     callback_group=io)
+            events = SubscriptionEventCallbacks(message_lost=lambda info, key=key: self.on_lost(key, info))
+            self.create_subscription(cls, topic, lambda msg, key=key: self.on_input(key, msg), inputs,
+                                     callback_group=io, event_callbacks=events)
         self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} on {p['device']}, "
                                f"max_age_ms {p['max_age_ms']} wait_ms {p['wait_ms']}; -> {p['detections_topic']}")
+
+    def on_lost(self, key: str, info) -> None:
+        """The middleware reports messages of one input topic it could not deliver (frames_lost_dds: images)."""
+        self.lost[key] += int(info.total_count_change)
+        self.warnings("lost", f"{info.total_count_change} message(s) on input {key} lost before delivery "
+                              f"({self.lost[key]} so far)")
 
     def on_input(self, key: str, msg) -> None:
         t0 = time.perf_counter()
@@ -114,6 +132,14 @@ class VehicleNode(Node):
         """Move decided frames to the compute queue (io group: from the inputs and the timer)."""
         if self.pairing.waiting():
             self.jobs.extend(self.pairing.ready(time.monotonic_ns()))
+            while len(self.jobs) > JOBS_MAX:
+                try:
+                    old = self.jobs.popleft()       # the compute thread may have taken it meanwhile
+                except IndexError:
+                    break
+                self.counts["frames_dropped_overload"] += 1
+                self.warnings("overload", f"vehicle frame at stamp {old.stamp_ns} dropped: {JOBS_MAX} frames wait "
+                                          f"for the model ({self.counts['frames_dropped_overload']} dropped so far)")
             if self.jobs:
                 self.kick.trigger()
 
@@ -151,6 +177,9 @@ class VehicleNode(Node):
                       feature_age_ms=(m.stamp_ns - feature.stamp_ns) / 1e6 if fused else -1.0,
                       feature_payload_bytes=feature.payload_bytes if fused else 0,
                       feature_frame_bytes=feature.frame_bytes if fused else 0, dropped=self.sync.dropped,
+                      frames_lost_dds=self.lost["image"],
+                      frames_dropped=self.sync.dropped + self.counts["frames_dropped_overload"] + self.lost["image"],
+                      queue_jobs=len(self.jobs), sync_pending=self.sync.pending(),
                       frame_ms=1e3 * (time.perf_counter() - t0), io_s=self.io_s, compute_s=self.compute_s,
                       model_s=self.model_s, **self.counts)
         t_diag = time.perf_counter()

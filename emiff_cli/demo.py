@@ -135,7 +135,9 @@ def summarize(mcap: Path, pairs, results_dir: Path) -> tuple[dict, object]:
                 for k in ("decode_ms", "prepare_ms", "model_ms", "encode_ms", "frame_ms")})
     feats = list(rec.features.values())
     res, _, _, _ = score(pairs, read_results(mcap_to_results(mcap, results_dir)), "dair")
-    return {"frames": len(rec.frames), "fused": fused, "vehicle_only": len(rec.frames) - fused,
+    last = vd[-1] if vd else {}
+    counted = {k: int(float(last.get(k, 0))) for k in ("frames_dropped", "frames_failed", "bad_features")}
+    return {"frames": len(rec.frames), "fused": fused, "vehicle_only": len(rec.frames) - fused, **counted,
             "feature_payload_bytes": float(np.mean([f[0] for f in feats])) if feats else 0.0,
             "feature_message_bytes": float(np.mean([f[1] for f in feats])) if feats else 0.0,
             "boxes_per_frame": float(np.mean([len(f.boxes) for f in rec.frames])) if rec.frames else 0.0,
@@ -165,6 +167,8 @@ def draw_frames(rec, pairs, cfg, out: Path) -> Path:
 def print_summary(s: dict) -> None:
     print(f"frames {s['frames']}: fused {s['fused']}, vehicle-only {s['vehicle_only']}; "
           f"{s['boxes_per_frame']:.1f} boxes per frame")
+    print(f"dropped frames {s['frames_dropped']} (incomplete, overload or lost: /diagnostics frames_dropped), "
+          f"failed frames {s['frames_failed']}, bad features {s['bad_features']}")
     print(f"feature: {s['feature_payload_bytes']:.0f} B tensor payload, {s['feature_message_bytes']:.0f} B per "
           f"serialized message")
     print(f"AP_3D@0.5 {s['ap_3d_0.5']:.2f}  AP_BEV@0.5 {s['ap_bev_0.5']:.2f}  (DAIR-V2X protocol, overall)")

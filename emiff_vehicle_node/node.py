@@ -3,7 +3,8 @@
 A thin rclpy shell (STYLE.md §9) around core.py and pairing.py. Two callback groups on a 2-thread executor:
 `io` (subscriptions, the pairing timer: short) and `compute` (the model), so features keep arriving and
 wait_ms deadlines are kept while a frame runs; frames leave the pairing in order and the compute callback
-runs them in that order: exactly one detections message per vehicle frame, stamp = vehicle image stamp.
+runs them in that order: one detections message per complete vehicle frame while the model keeps up, stamp =
+vehicle image stamp; under overload frames are dropped and counted (frames_dropped, docs/reliability.md).
 A bad feature costs one error line and is dropped; its frame then runs vehicle-only. Any failure while handling
 one input or one frame costs that frame (error lines are rate-limited, with a count): a frame that fails
 (undecodable image, insane camera or pose, a model exception) still gets its detections message (no boxes) and

@@ -15,3 +15,4 @@ emiff_infra_node:
     pose_topic: /infrastructure/camera/pose
     feature_topic: /infrastructure/emiff/feature
     diagnostics_topic: /diagnostics
+    sign_key: ""              # "" = unsigned frames; a private key from `emiff keygen` signs every frame (docs/reliability.md)

@@ -17,3 +17,5 @@ emiff_vehicle_node:
     feature_topic: /infrastructure/emiff/feature
     detections_topic: /vehicle/emiff/detections
     diagnostics_topic: /diagnostics
+    trusted_keys: ""          # "" = accept unsigned features; else comma-separated .pub files: signed features only
+    replay_window_ms: 2000.0  # with trusted_keys: refuse a feature this much older than the newest of its key, or seen

@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "model": ("emiff_core.model.summary", "print a preset's shapes, parameters, MACs and transmitted bytes"),
     "train": ("emiff_core.train", "train a preset/variant on a DAIR-V2X-C folder"),
     "eval": ("emiff_cli.eval_cmd", "score a checkpoint, result JSONs or a recording with the DAIR-V2X protocol"),
+    "link": ("emiff_cli.link", "infrastructure and vehicle on two hosts (network namespaces) over a rate-limited link"),
     "demo": ("emiff_cli.demo", "the one-command demo: sample, convert, both nodes, replay, summary"),
 }
 

@@ -9,6 +9,10 @@ as --readers TOPIC=N asks, e.g. a node and a recorder on one topic), so no frame
 node's detections), counting timeouts; the clock is paused while waiting. The wait starts once that vehicle
 frame is out (the image's camera_info and poses too; the whole pair for converter files), since a responder
 needs all of them.
+--start-at WALL_NS sends the first message at that wall-clock time (time.time_ns()), so two replays on two
+hosts (`emiff link`: one per side) play in step; with --shift-stamps every header.stamp moves by the same
+amount (WALL_NS - the first log time), so stamps are wall-clock times on both sides and receivers on the
+other host measure latency against them, while messages of one frame keep equal stamps.
 """
 from __future__ import annotations
 
@@ -41,6 +45,8 @@ class PlayOptions:
     topics: list[str] | None = None
     restamp: bool = False
     min_readers: dict[str, int] = field(default_factory=dict)   # topic -> readers to wait for (else 1)
+    start_at_ns: int | None = None      # wall clock (time.time_ns) of the first message
+    shift_stamps: bool = False          # header.stamp += start_at_ns - first log time (needs start_at_ns)
 
 
 @dataclass
@@ -57,6 +63,12 @@ class PlayStats:
         return (f"replay summary: messages={sum(self.published.values())} vehicle_frames={self.vehicle_frames} "
                 f"passes={self.passes} lock_waits={self.lock_waits} lock_timeouts={self.lock_timeouts} "
                 f"lock_stale={self.lock_stale} elapsed_s={self.elapsed_s:.2f}")
+
+
+def cdr_stamp_ns(data: bytes) -> int:
+    """header.stamp of a CDR message whose first field is a std_msgs/Header (layout as in restamp_cdr)."""
+    order = "little" if data[1] & 1 else "big"
+    return int.from_bytes(data[4:8], order, signed=True) * 1_000_000_000 + int.from_bytes(data[8:12], order)
 
 
 def restamp_cdr(data: bytes, stamp_ns: int) -> bytes:
@@ -159,6 +171,8 @@ class Player:
         self.vehicle_stamps = _vehicle_stamps(pairs_meta, path)
         self.pubs = {t: node.create_publisher(msg_class(types[t]), t, REPLAY_PUB) for t in self.topics}
         self.restampers = {t: _Restamper(types[t]) for t in self.topics} if opts.restamp else {}
+        self.header_first = {t: _Restamper(types[t]).header_first for t in self.topics} if opts.shift_stamps else {}
+        self.shift_ns = 0   # set in run(): start_at_ns - first log time, with --shift-stamps
         self.clock_pub = None
         if opts.clock:
             from rosgraph_msgs.msg import Clock
@@ -202,6 +216,9 @@ class Player:
         start_ns = self.summary.start_ns + int(self.opts.start_s * 1e9)
         pass_span = self._pass_span_ns(start_ns)
         t0_wall = time.monotonic_ns()
+        if self.opts.start_at_ns is not None:   # the same instant for every replay given this WALL_NS
+            t0_wall += self.opts.start_at_ns - time.time_ns()
+            self.shift_ns = self.opts.start_at_ns - start_ns if self.opts.shift_stamps else 0
         while not self.stop.is_set() and not self._limit_reached():
             offset = self.stats.passes * pass_span  # log-time offset of this pass
             t0_wall = self._play_pass(start_ns, offset, t0_wall)
@@ -277,6 +294,9 @@ class Player:
         data, stamp = msg.data, msg.log_time_ns
         if self.opts.restamp:  # publish wall time: receivers measure latency against it
             data, stamp = self.restampers[msg.topic](data)
+        elif self.shift_ns and self.header_first[msg.topic]:
+            stamp = cdr_stamp_ns(data) + self.shift_ns
+            data = restamp_cdr(data, stamp)
         self.pubs[msg.topic].publish(data)
         self.stats.published[msg.topic] += 1
         return stamp
@@ -321,6 +341,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="wait for N matched readers on TOPIC before starting, not 1 (repeatable)")
     p.add_argument("--topics", nargs="+", default=None, help="only these topics")
     p.add_argument("--restamp", action="store_true", help="header.stamp := publish wall time (latency benchmarks)")
+    p.add_argument("--start-at", type=int, default=None, metavar="WALL_NS",
+                   help="send the first message at this time.time_ns() (two replays in step, e.g. one per host)")
+    p.add_argument("--shift-stamps", action="store_true",
+                   help="with --start-at: header.stamp += WALL_NS - first log time (wall-clock stamps, frames intact)")
     return p
 
 
@@ -328,13 +352,16 @@ def _options(a: argparse.Namespace) -> PlayOptions:
     for name, value, ok in (("--rate", a.rate, a.rate > 0), ("--start", a.start, a.start >= 0),
                             ("--limit", a.limit, a.limit is None or a.limit > 0),
                             ("--lock-timeout", a.lock_timeout, a.lock_timeout > 0),
-                            ("--wait-subscribers", a.wait_subscribers, a.wait_subscribers >= 0)):
+                            ("--wait-subscribers", a.wait_subscribers, a.wait_subscribers >= 0),
+                            ("--start-at", a.start_at, a.start_at is None or a.start_at > 0)):
         if not ok:
             raise ValueError(f"{name} {value}: expected a positive number")
+    if a.shift_stamps and (a.start_at is None or a.restamp):
+        raise ValueError("--shift-stamps needs --start-at WALL_NS and excludes --restamp")
     return PlayOptions(rate=a.rate, loop=a.loop, start_s=a.start, limit=a.limit, clock=a.clock,
                        lock_step=a.lock_step, lock_type=a.lock_type, lock_timeout_s=a.lock_timeout,
                        wait_subscribers_s=a.wait_subscribers, topics=a.topics, restamp=a.restamp,
-                       min_readers=parse_readers(a.readers))
+                       min_readers=parse_readers(a.readers), start_at_ns=a.start_at, shift_stamps=a.shift_stamps)
 
 
 def parse_readers(items: list[str]) -> dict[str, int]:

@@ -59,6 +59,10 @@ def _parser() -> argparse.ArgumentParser:
                         "runs over the frames first and the features are sent at the real rate (link_features.py)")
     p.add_argument("--infra-ms", type=float, default=50.0,
                    help="precomputed: each feature leaves this long after its image stamp (default 50)")
+    p.add_argument("--feature-depth", type=int, default=0,
+                   help="precomputed: the feature writer's history depth (default 0: the node's, msg_codec/qos.py)")
+    p.add_argument("--feature-lifespan-ms", type=float, default=0.0,
+                   help="precomputed: the feature writer's lifespan QoS (default 0: none, as the node)")
     p.add_argument("--max-age-ms", type=float, default=None, help="vehicle node max_age_ms (default: the node's)")
     p.add_argument("--wait-ms", type=float, default=None, help="vehicle node wait_ms (default: the node's)")
     p.add_argument("--domain", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", "1") or 1),
@@ -129,7 +133,7 @@ def replay_procs(a, hosts, out: Path, env: dict, start_at_ns: int, n_frames: int
                  "--topics", INFRA_IMAGE, INFRA_INFO, INFRA_CAM_POSE, "--readers", f"{INFRA_CAM_POSE}=2"]
     else:   # the vehicle node (across the link) and the local recorder read the features
         infra = [py, "-m", "emiff_cli.link_features", str(out / "features.mcap"), "--start-at", str(start_at_ns),
-                 "--readers", "2"]
+                 "--readers", "2", "--depth", str(a.feature_depth), "--lifespan-ms", str(a.feature_lifespan_ms)]
     return [Proc("replay_infra", ns(hosts.infra_ns, infra), env, logs / "replay_infra.log"), *procs]
 
 
@@ -252,7 +256,7 @@ def run(a) -> dict:
     sent = ls.feature_sizes(out / "infra.mcap")
     wire = json.loads((out / "wire.json").read_text()) if (out / "wire.json").is_file() else {}
     s = {"rate": a.rate, "rate_bps": link_net.parse_rate(a.rate), "queue_ms": a.queue_ms, "wire": a.wire,
-         "infra": a.infra,
+         "infra": a.infra, "feature_depth": a.feature_depth, "feature_lifespan_ms": a.feature_lifespan_ms,
          "preset": cfg.preset, "variant": cfg.variant, **ls.frame_numbers(out / "link.mcap", pairs, out / "results")}
     s["feature_payload_bytes"] = float(np.mean([v[0] for v in sent.values()])) if sent else 0.0
     s["feature_message_bytes"] = float(np.mean([v[1] for v in sent.values()])) if sent else 0.0

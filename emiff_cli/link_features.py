@@ -128,14 +128,31 @@ def restamp_feature(cdr: bytes, shift_ns: int) -> bytes:
     return serialize_message(msg)
 
 
-def publish(path: Path, start_at_ns: int, readers: int, stop) -> int:
+def writer_qos(depth: int = 0, lifespan_ms: float = 0.0, best_effort: bool = False):
+    """The node's feature QoS (msg_codec.qos.FEATURE), optionally with another history depth, a lifespan
+    (samples older than that leave the writer's history: no resends of stale features) or BEST_EFFORT
+    (which only matches BEST_EFFORT readers: not the vehicle node's); for the link table's QoS rows."""
+    import copy
+    from rclpy.duration import Duration
+    from rclpy.qos import ReliabilityPolicy
+    from msg_codec.qos import FEATURE as FEATURE_QOS
+    q = copy.copy(FEATURE_QOS)
+    if depth > 0:
+        q.depth = depth
+    if lifespan_ms > 0:
+        q.lifespan = Duration(nanoseconds=int(lifespan_ms * 1e6))
+    if best_effort:
+        q.reliability = ReliabilityPolicy.BEST_EFFORT
+    return q
+
+
+def publish(path: Path, start_at_ns: int, readers: int, stop, qos=None) -> int:
     """The publisher half (rclpy initialised): returns the number of features sent."""
     import rclpy
     from rclpy.duration import Duration
     from sensor_msgs.msg import CompressedImage
-    from msg_codec.qos import FEATURE as FEATURE_QOS
     node = rclpy.create_node("emiff_link_features")
-    pub = node.create_publisher(CompressedImage, FEATURE, FEATURE_QOS)
+    pub = node.create_publisher(CompressedImage, FEATURE, qos or writer_qos())
     try:
         while pub.get_subscription_count() < readers and not stop.is_set():
             stop.wait(0.05)
@@ -163,12 +180,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("mcap", type=Path)
     p.add_argument("--start-at", type=int, required=True, metavar="WALL_NS")
     p.add_argument("--readers", type=int, default=1)
+    p.add_argument("--depth", type=int, default=0, help="writer history depth (default: the node's)")
+    p.add_argument("--lifespan-ms", type=float, default=0.0, help="writer lifespan (default: none, as the node)")
     a = p.parse_args(argv)
     from msg_codec.ros_env import init_tool
     stop = init_tool()
     import rclpy
     try:
-        publish(a.mcap, a.start_at, a.readers, stop)
+        publish(a.mcap, a.start_at, a.readers, stop, writer_qos(a.depth, a.lifespan_ms))
     finally:
         rclpy.try_shutdown()
     return 0

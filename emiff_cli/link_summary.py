@@ -99,6 +99,7 @@ def wire_numbers(wire: dict, marks: dict, frames: int, sent: dict[int, tuple[int
         "data_bytes_per_frame_by_topic": {k: round(v / per, 1) for k, v in
                                           sorted(window(wire, "data_bytes_by_topic", marks).items())},
         "data_bytes_by_topic_whole_run": {k: sum(v.values()) for k, v in wire.get("data_bytes_by_topic", {}).items()},
+        "capture_dropped": wire.get("capture_dropped"),
         "features_sent": len(sent),
         "features_delivered": len(done),
         "feature_latency_ms": _pct([(s["complete_ns"] - s["stamp_ns"]) / 1e6 for s in done]),

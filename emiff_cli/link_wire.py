@@ -27,7 +27,8 @@ import sys
 import threading
 from collections import defaultdict
 
-ETH_P_ALL, PACKET_OUTGOING, SO_TIMESTAMPNS = 0x0003, 4, 35
+ETH_P_ALL, PACKET_OUTGOING, SO_TIMESTAMPNS, SO_RCVBUFFORCE = 0x0003, 4, 35, 33
+SOL_PACKET, PACKET_STATISTICS = 263, 6
 DATA, DATA_FRAG, INFO_TS, INFO_DST = 0x15, 0x16, 0x09, 0x0E
 ACKNACK, NACK_FRAG, HEARTBEAT, GAP = 0x06, 0x12, 0x07, 0x08
 PID_SENTINEL, PID_TOPIC_NAME, PID_ENDPOINT_GUID = 0x0001, 0x0005, 0x005A
@@ -49,7 +50,8 @@ class Capture:
         self.by_writer = defaultdict(lambda: defaultdict(int))   # (direction, writer GUID) -> {bin: data bytes}
         self.topics: dict[str, str] = {}         # writer GUID hex -> topic name (from SEDP)
         self.samples: dict[tuple[str, int, int], dict] = {}
-        self._datagrams: dict[tuple, tuple[str, list]] = {}   # (src, dst, ip id) -> (key, samples to complete)
+        self._datagrams: dict[tuple, tuple] = {}   # (src, dst, ip id) -> (key, samples to complete, writer)
+        self.dropped = 0                           # frames the kernel could not hand to the capture (its statistics)
 
     # -- frames and datagrams ---------------------------------------------------------------------------
     def add(self, frame: bytes, outgoing: bool, t_ns: int) -> None:
@@ -210,7 +212,7 @@ class Capture:
                     "stamp_ns": s.get("stamp_ns"),
                     "source_ns": s.get("source_ns"), "complete_ns": s.get("complete_ns"), "bytes": s.get("bytes"),
                     "fragments": s["need"]} for s in self.samples.values()]
-        return {"bin_ns": BIN_NS, "bytes": _plain(self.bytes), "packets": _plain(self.packets), "topics": self.topics,
+        return {"bin_ns": BIN_NS, "capture_dropped": self.dropped, "bytes": _plain(self.bytes), "packets": _plain(self.packets), "topics": self.topics,
                 "data_bytes_by_topic": _plain(self._by_topic()),
                 "samples": samples}
 
@@ -228,6 +230,7 @@ def window_sum(binned: dict[str, dict[str, int]], bin_ns: int, t0_ns: int, t1_ns
 def capture(dev: str, cap: Capture, stop: threading.Event) -> None:
     sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(ETH_P_ALL))
     sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 64 << 20)   # a busy CPU must not make the capture drop
     sock.bind((dev, 0))
     sock.settimeout(0.2)
     print(f"link_wire: capturing on {dev}", flush=True)
@@ -244,6 +247,7 @@ def capture(dev: str, cap: Capture, stop: threading.Event) -> None:
                 sec, nsec = struct.unpack("qq", value[:16])
                 t_ns = sec * 1_000_000_000 + nsec
         cap.add(data, addr[2] == PACKET_OUTGOING, t_ns)
+    _, cap.dropped = struct.unpack("II", sock.getsockopt(SOL_PACKET, PACKET_STATISTICS, 8))
     sock.close()
 
 

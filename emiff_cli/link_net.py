@@ -114,7 +114,15 @@ def counters(ns: str) -> dict[str, int]:
            "rx_bytes": link["rx"]["bytes"], "rx_packets": link["rx"]["packets"], "qdisc_drops": 0}
     qd = json.loads(_run(["tc", "-n", ns, "-s", "-j", "qdisc", "show", "dev", DEV]) or "[]")
     out["qdisc_drops"] = sum(int(q.get("drops", 0)) for q in qd)
+    out["udp_rcvbuf_errors"] = udp_rcvbuf_errors(ns)
     return out
+
+
+def udp_rcvbuf_errors(ns: str) -> int:
+    """UDP datagrams the namespace's kernel dropped because a socket's receive buffer was full (/proc/net/snmp)."""
+    rows = [line.split() for line in _run(["ip", "netns", "exec", ns, "cat", "/proc/net/snmp"]).splitlines()
+            if line.startswith("Udp:")]
+    return int(dict(zip(rows[0][1:], rows[1][1:])).get("RcvbufErrors", 0)) if len(rows) >= 2 else 0
 
 
 def existing_namespaces() -> set[str]:

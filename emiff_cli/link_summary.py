@@ -100,6 +100,8 @@ def wire_numbers(wire: dict, marks: dict, frames: int, sent: dict[int, tuple[int
                                           sorted(window(wire, "data_bytes_by_topic", marks).items())},
         "data_bytes_by_topic_whole_run": {k: sum(v.values()) for k, v in wire.get("data_bytes_by_topic", {}).items()},
         "capture_dropped": wire.get("capture_dropped"),
+        "udp_rcvbuf_errors": {side: marks["end"][side].get("udp_rcvbuf_errors", 0) - marks["start"][side].get(
+            "udp_rcvbuf_errors", 0) for side in ("infra", "vehicle")},
         "features_sent": len(sent),
         "features_delivered": len(done),
         "feature_latency_ms": _pct([(s["complete_ns"] - s["stamp_ns"]) / 1e6 for s in done]),

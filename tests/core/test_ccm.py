@@ -49,16 +49,54 @@ def test_ccm_param_count_and_shared_module_shapes():
     torch.testing.assert_close(out_v, ccm.out(ccm.feat(f_v) * m[:, :, None, None]))
 
 
-def test_ccm_mask_depends_on_the_camera():
-    torch.manual_seed(1)
-    ccm = CCM(8, 8).eval()
-    ccm.bn_cam.running_var.fill_(1e4)       # keep the normalised vector in a non-saturated range
-    f = torch.randn(2, 8, 4, 4)
-    a = ccm([f], [_views()])[0]
-    v2 = _views()
-    v2.E[:, :3, 3] += 50.0                   # move the cameras: the channel mask must change
-    b = ccm([f], [v2])[0]
-    assert not torch.allclose(a, b)
+def _hand_ccm() -> CCM:
+    """CCM(1, 1) with weights set by hand: the mask is sigmoid(relu(K00' / 1000)) and the feature branch is
+    the identity up to the BNs' 1/sqrt(1 + eps), so the output can be computed by hand."""
+    ccm = CCM(1, 1).eval()
+    with torch.no_grad():
+        for p in ccm.parameters():
+            p.zero_()
+        ccm.bn_cam.weight.fill_(1.0)                  # running mean 0, var 1: v / sqrt(1 + eps)
+        ccm.mlp[0].weight[0, 0] = 1e-3                # reads K00' = sign * sw * fx
+        ccm.mlp[3].weight.fill_(1.0)
+        ccm.se[0].weight.fill_(1.0)
+        ccm.se[2].weight.fill_(1.0)
+        ccm.feat[0].weight[0, 0, 1, 1] = 1.0          # centre tap: the identity
+        ccm.feat[1].weight.fill_(1.0)
+        ccm.out.weight.fill_(1.0)
+    return ccm
+
+
+def test_ccm_by_hand_mask_gates_the_channels_and_the_flip_quirk_changes_it():
+    ccm = _hand_ccm()
+    bn = 1.0 / (1.0 + 1e-5) ** 0.5
+    x = torch.full((2, 1, 3, 4), 2.0)
+    out = ccm([x], [_views()])[0]
+    # frame 0: K00' = 0.5 * 1000 = 500 -> mask sigmoid(0.5 * bn); frame 1 is flipped: K00' = -0.25 * 2000
+    # = -500 -> relu gives 0 -> mask sigmoid(0) = 0.5 (without the quirk it would be sigmoid(0.5 * bn))
+    m0 = torch.sigmoid(torch.tensor(0.5 * bn)).item()
+    torch.testing.assert_close(out[0], torch.full((1, 3, 4), 2.0 * bn * m0))
+    torch.testing.assert_close(out[1], torch.full((1, 3, 4), 2.0 * bn * 0.5))
+    assert abs(m0 - 0.5) > 0.1
+
+
+def test_vehicle_half_applies_ccm_to_both_features():
+    from emiff_core.model.config import resolve
+    from emiff_core.model.summary import example_batch
+    from emiff_core.model.vehicle_half import VehicleHalf
+    torch.manual_seed(4)
+    cfg = resolve("tiny")
+    veh = VehicleHalf(cfg).eval()
+    b = example_batch(cfg, B=2, seed=2)
+    f_T = torch.randn(2, cfg.fc_channels, 16, 24)
+    with torch.no_grad():
+        f_veh, f_inf = veh.features(b.veh_img, b.veh, f_T, b.inf)
+        raw_v = veh.vehicle_feature(b.veh_img)
+        raw_i = veh.infra_feature(f_T, raw_v)
+        want_v, want_i = veh.ccm([raw_v, raw_i], [b.veh, b.inf])
+    torch.testing.assert_close(f_veh, want_v)
+    torch.testing.assert_close(f_inf, want_i)
+    assert not torch.allclose(f_veh, raw_v) and not torch.allclose(f_inf, raw_i)
 
 
 def test_single_camera_vector_in_training_uses_running_stats():

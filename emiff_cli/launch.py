@@ -103,17 +103,3 @@ class Launcher:
         codes = {proc.name: (proc.popen.wait() if proc.popen is not None else None) for proc in self.procs}
         self.on_event("exit codes " + ", ".join(f"{k}={v}" for k, v in codes.items()))
         return codes
-
-
-def wait_for_line(path: Path, text: str, timeout_s: float, stop: threading.Event | None = None,
-                  alive: Callable[[], bool] | None = None) -> bool:
-    """True once `text` appears in the log file `path` (a child's readiness line), False on timeout,
-    stop or when `alive()` turns False."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not (stop is not None and stop.is_set()):
-        if Path(path).is_file() and text in Path(path).read_text(errors="replace"):
-            return True
-        if alive is not None and not alive():
-            return False
-        time.sleep(0.1)
-    return False

@@ -74,9 +74,5 @@ class Pairing:
             self._waiting.popleft()
         return out
 
-    def next_deadline_ns(self) -> int | None:
-        """When the oldest waiting frame gives up, or None if none waits."""
-        return self._waiting[0][2] + self.wait_ns if self._waiting else None
-
     def waiting(self) -> int:
         return len(self._waiting)

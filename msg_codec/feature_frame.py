@@ -288,14 +288,6 @@ _PAIRS = ((WireDtype.FP32, QuantMode.NONE), (WireDtype.FP16, QuantMode.NONE),
           (WireDtype.INT8, QuantMode.PER_TENSOR), (WireDtype.INT8, QuantMode.PER_CHANNEL))
 
 
-def parse_frame_format(fmt: str) -> tuple[WireDtype, QuantMode, bool]:
-    """Inverse of frame_format; FormatMismatch for anything else."""
-    known = {frame_format(d, q, z): (d, q, z) for d, q in _PAIRS for z in (False, True)}
-    if fmt not in known:
-        raise E.FormatMismatch(f"format {fmt!r}: expected one of {sorted(known)}")
-    return known[fmt]
-
-
 def frame_to_msg(frame_bytes: bytes, stamp_ns: int, frame_id: str = "infrastructure_camera",
                  fmt: str = "emiff/v1;fp32"):
     """Frame bytes -> sensor_msgs/CompressedImage. `data` gets bytes (a numpy array would be ~100x slower)."""

@@ -47,11 +47,6 @@ def msg_class(type_name: str) -> type:
     return cls
 
 
-def type_name_of(cls: type) -> str:
-    """The rclpy message class -> 'pkg/msg/Type' (its module is `pkg.msg._type`)."""
-    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
-
-
 def message_stamp_ns(msg) -> int | None:
     """The stamp a message carries: header.stamp, or the first marker's for a MarkerArray (detections and
     GT have no top-level header, ARCHITECTURE.md §3); None if it has neither."""

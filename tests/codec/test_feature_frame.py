@@ -11,7 +11,7 @@ import zstandard
 
 from msg_codec import errors as E
 from msg_codec.feature_frame import (HEADER_SIZE, FeatureFrame, Limits, decode_frame, encode_frame, frame_format,
-                                     frame_to_msg, msg_to_frame_bytes, parse_frame_format)
+                                     frame_to_msg, msg_to_frame_bytes)
 from msg_codec.quantize import round_trip
 
 MODES = [("fp32", None), ("fp16", None), ("int8", "per-tensor"), ("int8", "per-channel")]
@@ -281,12 +281,9 @@ def test_errors_are_one_line_codec_errors():
 def test_frame_format():
     assert frame_format("fp32") == "emiff/v1;fp32"
     assert frame_format("int8", "per-channel", True) == "emiff/v1;int8-per-channel+zstd"
-    for d, q in MODES:
-        for z in (False, True):
-            got = parse_frame_format(frame_format(d, q, z))
-            assert (got[0].value, got[1].value, got[2]) == (d, q or "none", z)
-    with pytest.raises(E.FormatMismatch):
-        parse_frame_format("jpeg")
+    assert frame_format("fp16", None, True) == "emiff/v1;fp16+zstd"
+    assert frame_format("int8", "per-tensor") == "emiff/v1;int8-per-tensor"
+    assert len({frame_format(d, q, z) for d, q in MODES for z in (False, True)}) == 2 * len(MODES)
 
 
 def test_compressed_image_through_rclpy_serialization():

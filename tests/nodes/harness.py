@@ -16,7 +16,6 @@ from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
-from emiff_cli.launch import wait_for_line
 
 REPO = Path(__file__).resolve().parents[2]
 DETECTIONS, FEATURE, DIAGNOSTICS = "/vehicle/emiff/detections", "/infrastructure/emiff/feature", "/diagnostics"
@@ -156,6 +155,19 @@ def start_node(kind: str, env: dict[str, str], log: Path, params: dict) -> subpr
     with open(log, "ab") as out:
         return subprocess.Popen([sys.executable, "-m", f"emiff_{kind}_node", "--ros-args", *args], env=env,
                                 cwd=REPO, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def wait_for_line(path: Path, text: str, timeout_s: float, alive=None) -> bool:
+    """True once `text` appears in the log file `path` (a child's readiness line), False on timeout or when
+    `alive()` turns False."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if Path(path).is_file() and text in Path(path).read_text(errors="replace"):
+            return True
+        if alive is not None and not alive():
+            return False
+        time.sleep(0.1)   # polling a log file: the child gives no other signal
+    return False
 
 
 def wait_ready(proc: subprocess.Popen, log: Path, timeout_s: float = 120.0) -> None:

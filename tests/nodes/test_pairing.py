@@ -22,10 +22,10 @@ def test_fresh_feature_in_window_is_taken_at_once_newest_first():
 def test_waits_for_a_feature_then_goes_vehicle_only_after_wait_ms():
     p = Pairing(max_age_ms=100, wait_ms=50)
     p.add_frame("v", 1000 * MS, now_ns=0)
-    assert p.ready(now_ns=49 * MS) == [] and p.next_deadline_ns() == 50 * MS
+    assert p.ready(now_ns=49 * MS) == [] and p.waiting() == 1
     [job] = p.ready(now_ns=50 * MS)
     assert job.feature is None and job.waited_ns == 50 * MS and "after wait" in job.reason
-    assert p.next_deadline_ns() is None
+    assert p.waiting() == 0
 
 
 def test_feature_arriving_during_the_wait_is_used():

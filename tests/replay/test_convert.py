@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from emiff_core.data import load_pairs
-from emiff_core.geometry.transforms import quaternion_to_rotation
+from msg_codec.camera import quat_to_rotation
 from replay import convert as conv
 from tests.core.dair_fixture import write_dair_fixture
 
@@ -48,7 +48,7 @@ def check_pose(msg, T: np.ndarray) -> None:
     p, q = msg.pose.position, msg.pose.orientation
     assert msg.header.frame_id == "world"
     np.testing.assert_array_equal([p.x, p.y, p.z], T[:3, 3])          # float64 end to end
-    np.testing.assert_allclose(quaternion_to_rotation([q.x, q.y, q.z, q.w]), T[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(quat_to_rotation(np.array([q.x, q.y, q.z, q.w])), T[:3, :3], atol=1e-12)
     assert math.isclose(q.x ** 2 + q.y ** 2 + q.z ** 2 + q.w ** 2, 1.0, abs_tol=1e-12)
 
 

@@ -5,12 +5,10 @@ simulated wire -> VehicleHalf), boxes after rotated NMS. `ab_cost` is what cross
 the f_T tensor in the wire dtype plus its int8 scales (32,640 B fp32 for the paper preset, §3); 0 when
 no infrastructure feature is used (veh_only, or --no-infra: the vehicle-only fallback of a fused model).
 
-    python -m emiff_core.infer --checkpoint ck.pt --data ROOT --split val --out results/
+    emiff eval --checkpoint ck.pt --data ROOT --split val --out results/   (emiff_cli/eval_cmd.py)
 """
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 
 import torch
@@ -18,7 +16,7 @@ from torch import Tensor
 
 from emiff_core.checkpoint import load_checkpoint
 from emiff_core.data.pipeline import Batch, PairDataset, make_collate
-from emiff_core.device import DEVICE_CHOICES, pick_device
+from emiff_core.device import pick_device
 from emiff_core.model.detections import Detections
 from emiff_core.model.detector import EmiffDetector, parse_wire
 
@@ -76,29 +74,3 @@ def predict_split(checkpoint, root, split: str = "val", split_file=None, out_dir
         dets, ab = predict_batch(model, batch, no_infra)
         write_results(out_dir, batch.vehicle_ids[0], dets[0].boxes, dets[0].scores, ab[0])
     return out_dir
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m emiff_core.infer", description="checkpoint -> result JSONs of a split")
-    p.add_argument("--checkpoint", default=None, help="default: the shipped lite checkpoint")
-    p.add_argument("--data", required=True)
-    p.add_argument("--split", default="val")
-    p.add_argument("--split-file", default=None)
-    p.add_argument("--out", default="results")
-    p.add_argument("--device", choices=DEVICE_CHOICES, default="auto")
-    p.add_argument("--wire", default=None, help="fp32, fp16, int8-per-tensor, int8-per-channel")
-    p.add_argument("--no-infra", action="store_true", help="score the vehicle-only fallback (f_T None, ab_cost 0)")
-    p.add_argument("--limit", type=int, default=None)
-    a = p.parse_args(argv)
-    from emiff_core.data.errors import DatasetError
-    try:
-        out = predict_split(a.checkpoint, a.data, a.split, a.split_file, a.out, a.device, a.wire, a.no_infra, a.limit)
-    except (ValueError, OSError, DatasetError) as e:
-        print(f"emiff infer: {e}", file=sys.stderr)
-        return 1
-    print(out)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

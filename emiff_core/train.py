@@ -75,7 +75,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, help="stop after this global step (saves OUT/last.pt)")
     p.add_argument("--wire", default=None, help="simulate the link in training: fp32, fp16, int8 ... (model2d)")
     p.add_argument("--log-every", type=int, default=10, help="progress line every N steps when stderr is no tty")
-    p.add_argument("--debug-rank-state", action="store_true", help=argparse.SUPPRESS)  # tests: per-rank hash
     return p
 
 
@@ -159,7 +158,7 @@ def train_state(r: "Run", step: int, epoch: int, batch_in_epoch: int) -> dict:
             "scaler": r.scaler.state_dict() if r.scaler is not None else None,
             "step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch,
             "rng": {"scheme": "SeedSequence([seed, rank, step]) per step", "seed": r.args.seed, "world_size": r.world},
-            "args": {k: v for k, v in vars(r.args).items() if k != "debug_rank_state"}}
+            "args": vars(r.args)}
 
 
 def state_hash(model: nn.Module) -> str:
@@ -256,11 +255,29 @@ def setup_run(args) -> tuple[Run, int]:
                Path(args.out), steps_per_epoch, total if args.max_steps is None else min(args.max_steps, total)), len(pairs)
 
 
-def run(args) -> int:
+def check_ranks_agree(r: Run) -> str:
+    """After a multi-rank run: every rank's weights and buffers hash the same (DDP kept them in step), else
+    RuntimeError. -> the hash, which rank 0 prints."""
+    sync_buffers(r.model, r.world)
+    digest = state_hash(r.model)
+    hashes: list = [None] * r.world
+    dist.all_gather_object(hashes, digest)
+    if len(set(hashes)) != 1:
+        raise RuntimeError(f"ranks ended with different weights: {hashes}; this is a bug, please report it")
+    return digest
+
+
+def prepare(args) -> tuple[Run, int, tuple[int, int, int]]:
+    """Everything a bad flag, file or checkpoint can fail: -> (run, number of pairs, (step, epoch, skip))."""
     if args.threads:
         torch.set_num_threads(args.threads)
     r, n_pairs = setup_run(args)
-    step, epoch, skip = resume_from(r) if args.resume else (0, 0, 0)
+    return r, n_pairs, (resume_from(r) if args.resume else (0, 0, 0))
+
+
+def run(r: Run, n_pairs: int, start: tuple[int, int, int]) -> int:
+    args = r.args
+    step, epoch, skip = start
     progress = log = None
     if r.rank == 0:  # only rank 0 writes
         r.out.mkdir(parents=True, exist_ok=True)
@@ -276,10 +293,10 @@ def run(args) -> int:
         if log is not None:
             log.close()
             progress.close()
-    if args.debug_rank_state:
-        sync_buffers(r.model, r.world)
-        (r.out / f"rank{r.rank}_state.json").write_text(json.dumps({"step": step, "sha256": state_hash(r.model)}))
     if r.world > 1:
+        digest = check_ranks_agree(r)
+        if r.rank == 0:
+            print(f"emiff train: {r.world} ranks agree after step {step}: weights sha256 {digest}", file=sys.stderr)
         dist.barrier()
         dist.destroy_process_group()
     return 0
@@ -365,13 +382,21 @@ def _save(r: Run, step: int, epoch: int, b: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from emiff_core.checkpoint import CheckpointError
     from emiff_core.data.errors import DatasetError
+    from emiff_core.data.pipeline import ImageError
     threads = torch.get_num_threads()
     try:
-        return run(args)
-    except (ValueError, OSError, DatasetError) as e:  # DatasetError, CheckpointError, ImageError, bad flags: one line
-        print(f"emiff train: {e}", file=sys.stderr)
-        return 1
+        try:    # bad flags, config overrides, data folder or checkpoint to resume: one line
+            r, n_pairs, start = prepare(args)
+        except (ValueError, OSError, DatasetError) as e:
+            print(f"emiff train: {e}", file=sys.stderr)
+            return 1
+        try:    # a bad file met during the run; anything else is a bug and keeps its traceback
+            return run(r, n_pairs, start)
+        except (DatasetError, CheckpointError, ImageError, OSError) as e:
+            print(f"emiff train: {e}", file=sys.stderr)
+            return 1
     finally:
         torch.set_num_threads(threads)  # main() is also called in-process (tests): leave the caller's setting
 

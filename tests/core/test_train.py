@@ -92,22 +92,21 @@ def test_resume_continues_the_same_loss_curve(data_root, tmp_path):
 def test_torchrun_two_ranks_end_with_identical_weights(data_root, tmp_path):
     out = tmp_path / "ddp"
     args = ["--preset", "tiny", "--data", str(data_root), "--split", "all", "--limit", "4", "--out", str(out),
-            "--epochs", "1", "--repeat", "1", "--device", "cpu", "--seed", "5", "--threads", "1", *SMALL,
-            "--debug-rank-state"]
+            "--epochs", "1", "--repeat", "1", "--device", "cpu", "--seed", "5", "--threads", "1", *SMALL]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                         "-m", "emiff_core.train", *args], env=env, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-3000:]
-    s0 = json.loads((out / "rank0_state.json").read_text())
-    s1 = json.loads((out / "rank1_state.json").read_text())
-    assert s0["step"] == s1["step"] == 2                                            # 4 pairs / 2 ranks
-    assert s0["sha256"] == s1["sha256"]
+    # every rank hashes its weights at the end and rank 0 reports that they agree (train.check_ranks_agree)
+    agree = [line for line in r.stderr.splitlines() if "ranks agree" in line]
+    assert len(agree) == 1 and "2 ranks agree after step 2:" in agree[0], r.stderr[-3000:]   # 4 pairs / 2 ranks
+    digest = agree[0].rsplit(" ", 1)[1]
     cfg, state, extra = load_checkpoint(out / "last.pt")
     model = make_model(cfg)
     model.load_state_dict(state)
-    assert state_hash(model) == s0["sha256"] and extra["rng"]["world_size"] == 2
+    assert state_hash(model) == digest and extra["rng"]["world_size"] == 2
     torch.manual_seed(5)
-    assert state_hash(make_model(cfg)) != s0["sha256"]                              # it did train
+    assert state_hash(make_model(cfg)) != digest                                    # it did train
     assert [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines()] == [1, 2]
 
 
@@ -141,7 +140,24 @@ def test_predict_split_writes_results_the_evaluator_reads(data_root, tmp_path):
         ev.add_frame(corners_dair(p.gt_boxes), *res[p.vehicle_id], frame_id=p.vehicle_id)
     table = ev.result()
     assert table["frames"] == 3 and table["ab_bytes"] == 12 * 16 * 4
-    assert 0.0 <= table["bev"]["0.3"]["overall"] <= 100.0
+    assert all(0.0 <= table[v][t]["overall"] <= 100.0 for v in ("3d", "bev") for t in ("0.3", "0.5", "0.7"))
+    # the result files of the GT itself, through the same writer and reader, score as they do in
+    # memory, and find every GT: the files carry boxes the evaluator matches, not just numbers in range
+    from emiff_core.results import write_results
+    ev_gt = Evaluator("dair")
+    for p in pairs:
+        write_results(tmp_path / "gt", p.vehicle_id, p.gt_boxes, np.ones(len(p.gt_boxes)), 0.0)
+        ev_gt.add_frame(corners_dair(p.gt_boxes), *read_results(tmp_path / "gt")[p.vehicle_id], frame_id=p.vehicle_id)
+    gt_table = ev_gt.result()
+    ev_mem = Evaluator("dair")            # the same GT as predictions, in memory
+    from emiff_core.geometry.boxes import corners_mmdet3d
+    for p in pairs:
+        n = len(p.gt_boxes)
+        ev_mem.add_frame(corners_dair(p.gt_boxes), corners_mmdet3d(p.gt_boxes), np.full(n, 2), np.ones(n),
+                         frame_id=p.vehicle_id)
+    assert gt_table == ev_mem.result()
+    # every GT found at IoU 0.7; the protocol's AP drops the first recall step, so it is 100 (1 - 1/num_gt)
+    assert gt_table["3d"]["0.7"]["overall"] == gt_table["bev"]["0.7"]["overall"] > 98.0
     veh = read_results(veh_dir)
     assert [v[3] for v in veh.values()] == [0.0, 0.0, 0.0]
     assert any(not np.array_equal(veh[k][2], res[k][2]) for k in res)  # the infra feature mattered

@@ -17,36 +17,10 @@ import sys
 from pathlib import Path
 
 import torch
-from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from anywhere in the repository
 
-from emiff_core.model.dcn import DeformConv2d  # noqa: E402
-
-
-@torch.no_grad()
-def offset_magnitudes(model: nn.Module, run) -> dict[str, tuple[float, float, tuple[int, int]]]:
-    """Run `run()` (one or more forwards of `model`) and return, per DeformConv2d by module name,
-    (mean |offset| px, max |offset| px, (h, w) of its input map) over every call."""
-    sums: dict[str, list] = {}
-
-    def hook(name):
-        def f(mod, inp, out):                      # out: (B, 2*k*k, Ho, Wo) offsets from the offset conv
-            s = sums.setdefault(name, [0.0, 0, 0.0, tuple(inp[0].shape[2:])])
-            a = out.abs()
-            s[0] += float(a.sum())
-            s[1] += a.numel()
-            s[2] = max(s[2], float(a.max()))
-        return f
-
-    handles = [m.conv_offset.register_forward_hook(hook(n)) for n, m in model.named_modules()
-               if isinstance(m, DeformConv2d)]
-    try:
-        run()
-    finally:
-        for h in handles:
-            h.remove()
-    return {n: (s[0] / max(s[1], 1), s[2], s[3]) for n, s in sums.items()}
+from emiff_core.model.dcn import offset_magnitudes  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

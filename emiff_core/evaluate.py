@@ -11,7 +11,7 @@ protocol "dair" (OpenDAIRV2X v2x/eval.py):
     whose point_in_box tests the signed side of the bottom and top face planes and the orthogonal projection
     onto the face against the face quad. Those are plane-side and in-polygon tests, invariant under the rigid
     map T_wv, so testing T_wv(world corners) against the axis-aligned cuboid in the vehicle frame gives the same
-    answer (up to float rounding exactly at a border). bench/eval_reference.py does it the world way; the two
+    answer (up to float rounding exactly at a border). tests/core/eval_reference.py does it the world way; the two
     agree in tests and in the bench.
   - class: predictions with label == car_label (2, the car superclass of §5.3); GT are all car.
   - IoU (§5.4): GT corners through perm_label, predictions through perm_pred (geometry/iou.py).

@@ -20,7 +20,7 @@ Where this differs from the official code, and why:
   Here the intersection polygon is built directly (vertices of each quad inside the other, with a 1e-9 m
   tolerance, plus every edge/edge crossing), ordered by angle about its centroid and measured with the
   shoelace formula: the TRUE intersection area, in [0, min(A1, A2)], for any configuration. For boxes in
-  general position both give the same polygon (tested against the literal clip in bench/eval_reference.py).
+  general position both give the same polygon (tested against the literal clip in tests/core/eval_reference.py).
   The official clip also needs the clip quad counter-clockwise (a clockwise one gives 0); here the inside
   test follows each quad's own winding.
 """

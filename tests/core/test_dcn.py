@@ -96,12 +96,9 @@ def test_bad_offset_shape_is_one_clear_error():
 
 
 def test_offset_magnitudes_reads_what_each_dcn_samples():
-    """bench/dcn_offsets.py: zero-initialised offsets read 0 px; a bias of 2.5 on one DCN's offset conv reads
-    2.5 px there (and only there), with that DCN's input map size."""
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-    from dcn_offsets import offset_magnitudes
+    """offset_magnitudes (what bench/dcn_offsets.py prints): zero-initialised offsets read 0 px; a bias of 2.5 on
+    one DCN's offset conv reads 2.5 px there (and only there), with that DCN's input map size."""
+    from emiff_core.model.dcn import offset_magnitudes
 
     from emiff_core.model.mca import MFC
     torch.manual_seed(0)

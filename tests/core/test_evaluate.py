@@ -7,8 +7,6 @@ first-ranked prediction is never counted (the "first-step quirk").
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,9 +14,8 @@ import pytest
 from emiff_core.evaluate import BUCKETS, EvalError, Evaluator, bucket_masks, compute_ap, evaluate, round_ap
 from emiff_core.geometry.boxes import corners_dair, corners_mmdet3d
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-from bench_eval import synthetic_frames, vectorised_raw_ap  # noqa: E402
-from eval_reference import reference_raw_ap  # noqa: E402
+from tests.core.eval_frames import synthetic_frames, vectorised_raw_ap
+from tests.core.eval_reference import reference_raw_ap
 
 CAR = 2
 

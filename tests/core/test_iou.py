@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +10,7 @@ from emiff_core.geometry.boxes import corners_dair, corners_mmdet3d
 from emiff_core.geometry.iou import (PERM_DAIR, PERM_MMDET3D, bev_iou, iou_3d, iou_corners, paired_iou_corners,
                                      quad_intersection_area)
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-from eval_reference import box_iou  # noqa: E402
+from tests.core.eval_reference import box_iou
 
 
 def box(x=0.0, y=0.0, z=0.0, l=4.0, w=2.0, h=1.5, yaw=0.0):

@@ -6,10 +6,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-N_PAIRS, FRAMES_PER_SCENE, SEED = 10, 5, 11     # two scenes of five pairs, far apart in time
+from tests.nodes.harness import FRAMES_PER_SCENE, N_PAIRS, SEED
+
 IMAGE_SIZE = (192, 108)
 CLS_INIT_STD, CLS_BIAS = 30.0, -6.0             # a few boxes per frame at score_thr 0.2, well-separated scores
 
@@ -69,12 +69,3 @@ def tiny_set(tmp_path_factory) -> TinySet:
     n_boxes = [len(d) for d in ts.offline()]
     assert sum(n > 0 for n in n_boxes) >= N_PAIRS // 2, f"the tiny checkpoint gives too few boxes: {n_boxes}"
     return ts
-
-
-def assert_same_boxes(got_boxes: np.ndarray, got_scores: np.ndarray, want, what: str) -> None:
-    """Online (from the MarkerArray) vs offline Detections: same count, order, boxes within 1e-4."""
-    assert len(got_scores) == len(want.scores), f"{what}: {len(got_scores)} boxes online, {len(want.scores)} offline"
-    np.testing.assert_allclose(got_boxes[:, :6], want.boxes[:, :6], atol=1e-4, err_msg=what)
-    dyaw = (got_boxes[:, 6] - want.boxes[:, 6] + np.pi) % (2 * np.pi) - np.pi   # markers wrap yaw to [-pi, pi)
-    np.testing.assert_allclose(dyaw, 0.0, atol=1e-4, err_msg=f"{what}: yaw")
-    np.testing.assert_allclose(got_scores, want.scores, atol=1e-4, err_msg=what)

@@ -16,8 +16,10 @@ from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
+N_PAIRS, FRAMES_PER_SCENE, SEED = 10, 5, 11     # the session data set (conftest.py): two scenes of five pairs, far apart
 DETECTIONS, FEATURE, DIAGNOSTICS = "/vehicle/emiff/detections", "/infrastructure/emiff/feature", "/diagnostics"
 INFRA_INPUTS = ["/infrastructure/camera/image/compressed", "/infrastructure/camera/camera_info",
                 "/infrastructure/camera/pose"]
@@ -185,3 +187,12 @@ def stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
         proc.kill()
         proc.wait()
         raise AssertionError(f"pid {proc.pid} ignored SIGINT for {timeout_s} s")
+
+
+def assert_same_boxes(got_boxes: np.ndarray, got_scores: np.ndarray, want, what: str) -> None:
+    """Online (from the MarkerArray) vs offline Detections: same count, order, boxes within 1e-4."""
+    assert len(got_scores) == len(want.scores), f"{what}: {len(got_scores)} boxes online, {len(want.scores)} offline"
+    np.testing.assert_allclose(got_boxes[:, :6], want.boxes[:, :6], atol=1e-4, err_msg=what)
+    dyaw = (got_boxes[:, 6] - want.boxes[:, 6] + np.pi) % (2 * np.pi) - np.pi   # markers wrap yaw to [-pi, pi)
+    np.testing.assert_allclose(dyaw, 0.0, atol=1e-4, err_msg=f"{what}: yaw")
+    np.testing.assert_allclose(got_scores, want.scores, atol=1e-4, err_msg=what)

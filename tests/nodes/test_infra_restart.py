@@ -7,8 +7,7 @@ import signal
 
 import pytest
 
-from tests.nodes.conftest import FRAMES_PER_SCENE
-from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, FEATURE, INFRA_INPUTS, VEHICLE_INPUTS, Bus, start_node, stop,
+from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, FRAMES_PER_SCENE, FEATURE, INFRA_INPUTS, VEHICLE_INPUTS, Bus, start_node, stop,
                                  vehicle_diag, wait_ready)
 
 pytestmark = pytest.mark.ros

@@ -10,8 +10,8 @@ import pytest
 from emiff_cli.launch import Launcher, Proc
 from msg_codec.markers import marker_array_to_boxes
 from replay.convert import GT_BOXES, TOPIC_TYPES
-from tests.nodes.conftest import assert_same_boxes
-from tests.nodes.harness import DETECTIONS, DIAGNOSTICS, Bus, start_node, stop, vehicle_diag, wait_ready
+from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, Bus, assert_same_boxes, start_node, stop, vehicle_diag,
+                                 wait_ready)
 
 pytestmark = pytest.mark.ros
 WIRE = "int8-per-channel"

@@ -32,3 +32,11 @@ def ros_domain(tmp_path) -> dict[str, str]:
     env = ros_env(domain_id=next(_DOMAIN_IDS), log_dir=log_dir)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     return env
+
+
+def pytest_collection_modifyitems(items) -> None:
+    """The `ros` marker is exactly the tests that start ROS 2 processes, i.e. those that take `ros_domain`
+    (`pytest -m "not ros"` runs the rest)."""
+    for item in items:
+        if "ros_domain" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.ros)

@@ -8,14 +8,12 @@ import struct
 import zlib
 
 import numpy as np
-import pytest
 
 from msg_codec.feature_frame import FeatureFrame, encode_frame, frame_to_msg
 from msg_codec.markers import marker_array_to_boxes
 from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, VEHICLE_INPUTS, Bus, assert_same_boxes, start_node, stop,
                                  vehicle_diag, wait_ready)
 
-pytestmark = pytest.mark.ros
 HEADER = 280          # msg_codec/feature_frame.py layout: shape at 12 (4 x u32), version at 4, payload at 280
 
 

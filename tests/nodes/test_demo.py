@@ -8,13 +8,11 @@ import sys
 from pathlib import Path
 
 import cv2
-import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from replay.convert import METADATA_PAIRS, TOPIC_TYPES
 
-pytestmark = pytest.mark.ros
 KEYS = ("frames", "fused", "vehicle_only", "feature_payload_bytes", "feature_message_bytes", "ap_3d_0.5",
         "ap_bev_0.5", "latency_ms", "mcap")
 N = 3

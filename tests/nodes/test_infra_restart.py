@@ -5,12 +5,10 @@ from __future__ import annotations
 
 import signal
 
-import pytest
 
 from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, FRAMES_PER_SCENE, FEATURE, INFRA_INPUTS, VEHICLE_INPUTS, Bus, start_node, stop,
                                  vehicle_diag, wait_ready)
 
-pytestmark = pytest.mark.ros
 WAIT_MS = 8000.0      # generous: a loaded 2-core CI machine must still fuse within it
 
 

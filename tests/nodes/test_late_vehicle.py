@@ -4,12 +4,10 @@ match under load, a restarted vehicle node): the feature topic is TRANSIENT_LOCA
 waiting `wait_ms` and going vehicle-only."""
 from __future__ import annotations
 
-import pytest
 
 from tests.nodes.harness import (DIAGNOSTICS, FEATURE, INFRA_INPUTS, VEHICLE_INPUTS, Bus, start_node, stop,
                                  vehicle_diag, wait_ready)
 
-pytestmark = pytest.mark.ros
 WAIT_MS = 8000.0      # as in test_infra_restart: room for a loaded 2-core machine
 
 

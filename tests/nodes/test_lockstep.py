@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import sys
 
-import pytest
 
 from emiff_cli.launch import Launcher, Proc
 from msg_codec.markers import marker_array_to_boxes
@@ -13,7 +12,6 @@ from replay.convert import GT_BOXES, TOPIC_TYPES
 from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, Bus, assert_same_boxes, start_node, stop, vehicle_diag,
                                  wait_ready)
 
-pytestmark = pytest.mark.ros
 WIRE = "int8-per-channel"
 
 

@@ -10,9 +10,6 @@ import pytest
 from emiff_infra_node import core as infra_core
 from emiff_vehicle_node import core as vehicle_core
 
-pytestmark = pytest.mark.ros
-
-
 def test_preset_mismatch_is_one_clear_error(ros_domain, tiny_set):
     res = subprocess.run([sys.executable, "-m", "emiff_infra_node", "--ros-args", "-p",
                           f"checkpoint:={tiny_set.checkpoint}", "-p", "preset:=lite"],

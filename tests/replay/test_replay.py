@@ -22,9 +22,6 @@ from tests.core.dair_fixture import write_dair_fixture
 
 HERE = Path(__file__).resolve().parent
 EMIFF = str(Path(sys.executable).with_name("emiff"))
-pytestmark = pytest.mark.ros
-
-
 @pytest.fixture(scope="module")
 def small_mcap(tmp_path_factory) -> Path:
     """3 pairs of tiny images (tests/core/dair_fixture.py), converted."""

@@ -18,9 +18,6 @@ sys.path.insert(0, str(HERE))
 import probe  # noqa: E402
 
 EMIFF = str(Path(sys.executable).with_name("emiff"))
-pytestmark = pytest.mark.ros
-
-
 @contextmanager
 def publisher(env, tmp_path, rate_hz=20.0):
     out = tmp_path / "pub.json"

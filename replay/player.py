@@ -178,7 +178,11 @@ class Player:
             if self.lock is not None and self.lock.sub.get_publisher_count() == 0:
                 out.append(f"{self.opts.lock_step} (lock-step, no publisher)")
             return out
+        said: list[str] = []
         while not self.stop.is_set() and time.monotonic() < deadline and lonely():
+            if lonely() != said:   # say so whenever the matched readers change: a user sees what is missing
+                said = lonely()
+                self.node.get_logger().info(f"waiting for readers on {', '.join(said)}")
             self.stop.wait(0.05)
         if lonely() and self.opts.wait_subscribers_s > 0:
             self.node.get_logger().info(f"no subscriber after {self.opts.wait_subscribers_s:.1f} s on {', '.join(lonely())}")

@@ -81,6 +81,18 @@ class Recorder:
         return on_message
 
 
+def _drain(node, rec: Recorder, limit_s: float = 1.0) -> None:
+    """After Ctrl-C / SIGTERM: write the samples the readers already hold (delivered and acknowledged, not yet
+    taken), so a recording keeps everything that reached it; bounded for topics that keep publishing."""
+    import rclpy
+    t_end = time.monotonic() + limit_s
+    while time.monotonic() < t_end:
+        before = sum(rec.counts.values())
+        rclpy.spin_once(node, timeout_sec=0.0)
+        if sum(rec.counts.values()) == before:
+            return
+
+
 def record(topics: list[str], out: str, duration_s: float | None = None, count: int | None = None,
            count_topic: str | None = None, discover_timeout_s: float = 10.0,
            stop: threading.Event | None = None, metadata: dict[str, dict[str, str]] | None = None) -> Counter:
@@ -106,6 +118,8 @@ def record(topics: list[str], out: str, duration_s: float | None = None, count: 
                 break
             if count is not None and all(rec.counts[t] >= count for t in watched):
                 break
+        if stop.is_set():
+            _drain(node, rec)
         writer.close()
         return rec.counts
     finally:

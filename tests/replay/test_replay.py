@@ -7,9 +7,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -69,6 +71,27 @@ class Probe:
             self.proc.send_signal(signal.SIGINT)
             self.proc.wait(timeout=10)
         return [json.loads(l) for l in self.out.read_text().splitlines()]
+
+
+def wait_for_stderr(proc: subprocess.Popen, text: str, timeout_s: float = 60) -> list[str]:
+    """Block until `proc` writes a stderr line containing `text` (its own signal that it got there). A thread
+    keeps reading stderr into the returned list until the process closes it; read stdout with proc.stdout."""
+    lines: queue.Queue = queue.Queue()
+    seen: list[str] = []
+
+    def pump() -> None:
+        for line in proc.stderr:
+            seen.append(line)
+            lines.put(line)
+    threading.Thread(target=pump, daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if text in lines.get(timeout=max(0.0, deadline - time.monotonic())):
+                return seen
+        except queue.Empty:
+            break
+    raise AssertionError(f"no stderr line with {text!r} within {timeout_s} s: {''.join(seen)[-3000:]}")
 
 
 def sub_probe(env, tmp_path, mcap: Path, expect: int, extra_topics=()) -> Probe:
@@ -156,18 +179,19 @@ def test_lock_step_waits_for_each_response(ros_domain, tmp_path, small_mcap):
 
 def test_readers_waits_for_every_reader_asked_for(ros_domain, tmp_path, small_mcap):
     """--readers TOPIC=2: the replay holds the first frame until a second reader has matched, so a reader that
-    comes 3 s late still gets every message (without it the 3 frames would be out in a fraction of a second)."""
+    comes after the replay matched the first one still gets every message."""
     vehicle = expected_by_topic(small_mcap)[conv.VEHICLE_IMAGE]
     topic = [f"{conv.VEHICLE_IMAGE}=sensor_msgs/msg/CompressedImage"]
     early = Probe(ros_domain, tmp_path, "sub", "--topics", *topic, "--expect", "3", "--timeout", "60", name="early")
     proc = subprocess.Popen([EMIFF, "replay", str(small_mcap), "--rate", "50", "--topics", conv.VEHICLE_IMAGE,
                              "--wait-subscribers", "60", "--readers", f"{conv.VEHICLE_IMAGE}=2"],
                             env=ros_domain, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(3.0)
-    assert proc.poll() is None, proc.communicate()   # still waiting for the second reader
+    # the replay has matched the first reader and holds: it says so (without --readers it would be publishing)
+    err = wait_for_stderr(proc, f"waiting for readers on {conv.VEHICLE_IMAGE} (1/2 readers)")
+    assert proc.poll() is None
     late = Probe(ros_domain, tmp_path, "sub", "--topics", *topic, "--expect", "3", "--timeout", "60", name="late")
-    out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 0, err[-3000:]
+    out = proc.stdout.read()
+    assert proc.wait(timeout=60) == 0, "".join(err)[-3000:]
     assert parse_summary(out)["messages"] == "3"
     for probe in (early, late):
         assert received_by_topic(probe.finish())[conv.VEHICLE_IMAGE] == vehicle
@@ -188,10 +212,13 @@ def test_lock_step_timeouts_are_counted(ros_domain, small_mcap):
     assert (s["lock_waits"], s["lock_timeouts"], s["vehicle_frames"]) == ("3", "3", "3")
 
 
-def test_sigterm_stops_cleanly(ros_domain, small_mcap):
-    proc = subprocess.Popen([EMIFF, "replay", str(small_mcap), "--loop", "--rate", "1", "--wait-subscribers", "0"],
+def test_sigterm_stops_cleanly(ros_domain, tmp_path, small_mcap):
+    topic = f"{conv.VEHICLE_IMAGE}=sensor_msgs/msg/CompressedImage"
+    probe = Probe(ros_domain, tmp_path, "sub", "--topics", topic, "--expect", "1", "--timeout", "60")
+    proc = subprocess.Popen([EMIFF, "replay", str(small_mcap), "--loop", "--rate", "1", "--topics",
+                             conv.VEHICLE_IMAGE, "--wait-subscribers", "30"],
                             env=ros_domain, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(3)
+    assert len(probe.finish(timeout=60)) == 1             # it is publishing: stop it in the middle of its loop
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
@@ -211,7 +238,8 @@ def test_record_keeps_what_it_got_on_sigint(ros_domain, tmp_path, small_mcap):
     replay(ros_domain, small_mcap, "--rate", "4")
     assert rec2.wait(timeout=30) == 0, rec2.stderr.read()
     assert sum(1 for m in iter_raw(out2) if m.topic == conv.VEHICLE_IMAGE) == 2
-    time.sleep(1.0)  # the last samples are acknowledged before replay exits; give the recorder a moment to write
+    # the replay exits once its readers acknowledged every sample; the recorder writes what its readers hold
+    # when it stops (record._drain), so SIGINT now loses nothing
     rec.send_signal(signal.SIGINT)
     stdout, stderr = rec.communicate(timeout=30)
     assert rec.returncode == 0, stderr

@@ -22,10 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
+from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE
+
 DEMO_SEED = 2027                 # the shipped checkpoint trains on other seeds (emiff_core/checkpoints/MAKING.md)
 DEMO_PAIRS, DEMO_FRAMES_PER_SCENE = 60, 10    # 6 scenes: the val split gets one (replay/synthetic/layout.py)
 CACHE = Path(os.environ.get("EMIFF_CACHE", Path.home() / ".cache" / "emiff"))
-DETECTIONS, FEATURE, DIAGNOSTICS = "/vehicle/emiff/detections", "/infrastructure/emiff/feature", "/diagnostics"
 REPLAY_RATE = 1000.0             # lock-step paces the replay; gaps between scenes/batches are not waited out
 WAIT_MS = 60_000.0               # lock-step: every frame waits for its own feature (online == offline)
 

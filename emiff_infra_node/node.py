@@ -15,6 +15,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage
 
 from diagnostic_msgs.msg import DiagnosticArray
 from emiff_infra_node import core
+from msg_codec import topics
 from msg_codec.camera import camera_info_arrays, pose_to_T, stamp_to_ns
 from msg_codec.diagnostics import Level, diagnostic_array
 from msg_codec.errors import CodecError
@@ -25,9 +26,8 @@ from msg_codec.qos import DIAGNOSTICS, FEATURE, SENSOR_SUB
 NAME = "emiff_infra_node"
 FRAME_ID = "infrastructure_camera"
 PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "wire": "fp32", "zstd": False, "threads": 0,
-          "sync_queue": 10, "image_topic": "/infrastructure/camera/image/compressed",
-          "camera_info_topic": "/infrastructure/camera/camera_info", "pose_topic": "/infrastructure/camera/pose",
-          "feature_topic": "/infrastructure/emiff/feature", "diagnostics_topic": "/diagnostics"}
+          "sync_queue": 10, "image_topic": topics.INFRA_IMAGE, "camera_info_topic": topics.INFRA_INFO,
+          "pose_topic": topics.INFRA_CAM_POSE, "feature_topic": topics.FEATURE, "diagnostics_topic": topics.DIAGNOSTICS}
 
 
 class InfraNode(Node):

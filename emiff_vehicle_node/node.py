@@ -21,6 +21,7 @@ from visualization_msgs.msg import MarkerArray
 from emiff_core.model.detections import Detections
 from emiff_vehicle_node import core
 from emiff_vehicle_node.pairing import Pairing
+from msg_codec import topics
 from msg_codec.camera import camera_info_arrays, pose_to_T, stamp_to_ns
 from msg_codec.diagnostics import Level, diagnostic_array
 from msg_codec.errors import CodecError
@@ -35,10 +36,9 @@ FRAME_ID = "vehicle_lidar"
 # executor's wait ("timer is canceled" RCLError); an idle tick costs microseconds.
 TIMER_S = 0.01
 PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "max_age_ms": 200.0, "wait_ms": 300.0, "threads": 0,
-          "sync_queue": 10, "image_topic": "/vehicle/camera/image/compressed",
-          "camera_info_topic": "/vehicle/camera/camera_info", "camera_pose_topic": "/vehicle/camera/pose",
-          "pose_topic": "/vehicle/pose", "feature_topic": "/infrastructure/emiff/feature",
-          "detections_topic": "/vehicle/emiff/detections", "diagnostics_topic": "/diagnostics"}
+          "sync_queue": 10, "image_topic": topics.VEHICLE_IMAGE, "camera_info_topic": topics.VEHICLE_INFO,
+          "camera_pose_topic": topics.VEHICLE_CAM_POSE, "pose_topic": topics.VEHICLE_POSE,
+          "feature_topic": topics.FEATURE, "detections_topic": topics.DETECTIONS, "diagnostics_topic": topics.DIAGNOSTICS}
 
 
 class VehicleNode(Node):

@@ -16,15 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from msg_codec.topics import (GT_BOXES, INFRA_CAM_POSE, INFRA_IMAGE, INFRA_INFO, VEHICLE_CAM_POSE, VEHICLE_IMAGE,
+                              VEHICLE_INFO, VEHICLE_POSE)
+
 # (topic, type) of every replay topic, in the order a pair writes them at equal stamps.
-VEHICLE_IMAGE = "/vehicle/camera/image/compressed"
-VEHICLE_INFO = "/vehicle/camera/camera_info"
-VEHICLE_CAM_POSE = "/vehicle/camera/pose"
-VEHICLE_POSE = "/vehicle/pose"
-INFRA_IMAGE = "/infrastructure/camera/image/compressed"
-INFRA_INFO = "/infrastructure/camera/camera_info"
-INFRA_CAM_POSE = "/infrastructure/camera/pose"
-GT_BOXES = "/ground_truth/boxes"
 TOPIC_TYPES: dict[str, str] = {
     INFRA_IMAGE: "sensor_msgs/msg/CompressedImage",
     INFRA_INFO: "sensor_msgs/msg/CameraInfo",

@@ -20,6 +20,7 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
+from msg_codec.topics import CLOCK as CLOCK_TOPIC
 from replay.convert import VEHICLE_IMAGE
 from replay.mcap_io import McapIOError, RawMessage, iter_raw, message_stamp_ns, msg_class, read_summary
 
@@ -162,7 +163,7 @@ class Player:
         self.clock_pub = None
         if opts.clock:
             from rosgraph_msgs.msg import Clock
-            self.clock_pub = node.create_publisher(Clock, "/clock", CLOCK)
+            self.clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, CLOCK)
         self.lock = _LockStep(node, opts.lock_step, opts.lock_type) if opts.lock_step else None
         self.stats = PlayStats()
 

@@ -17,12 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE
+from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE
 from replay.convert import METADATA_PAIRS
 from replay.mcap_io import McapIOError, exact_cdr, iter_raw, msg_class, read_metadata
 
-DETECTIONS = "/vehicle/emiff/detections"
-FEATURE = "/infrastructure/emiff/feature"
-DIAGNOSTICS = "/diagnostics"
 VEHICLE_NODE, INFRA_NODE = "emiff_vehicle_node", "emiff_infra_node"
 
 

@@ -18,13 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
+from msg_codec import topics
+from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE  # noqa: F401  (the tests import them from here)
+
 REPO = Path(__file__).resolve().parents[2]
 N_PAIRS, FRAMES_PER_SCENE, SEED = 10, 5, 11     # the session data set (conftest.py): two scenes of five pairs, far apart
-DETECTIONS, FEATURE, DIAGNOSTICS = "/vehicle/emiff/detections", "/infrastructure/emiff/feature", "/diagnostics"
-INFRA_INPUTS = ["/infrastructure/camera/image/compressed", "/infrastructure/camera/camera_info",
-                "/infrastructure/camera/pose"]
-VEHICLE_INPUTS = ["/vehicle/camera/image/compressed", "/vehicle/camera/camera_info", "/vehicle/camera/pose",
-                  "/vehicle/pose"]
+INFRA_INPUTS = [topics.INFRA_IMAGE, topics.INFRA_INFO, topics.INFRA_CAM_POSE]
+VEHICLE_INPUTS = [topics.VEHICLE_IMAGE, topics.VEHICLE_INFO, topics.VEHICLE_CAM_POSE, topics.VEHICLE_POSE]
 
 
 @dataclass

@@ -12,27 +12,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-from torch import Tensor
 
 from emiff_core.checkpoint import load_checkpoint
 from emiff_core.data.pipeline import Batch, PairDataset, make_collate
 from emiff_core.device import pick_device
 from emiff_core.model.detections import Detections
-from emiff_core.model.detector import EmiffDetector, parse_wire
-
-_WIRE_ITEMSIZE = {None: 4, "fp16": 2, "int8": 1}
-_SCALE_BYTES = 4  # one float32 per int8 scale (msg_codec feature frame)
-
-
-def transmitted_bytes(f_T: Tensor, wire: str | tuple[str, str] | None) -> int:
-    """Bytes of one frame's f_T (C, h, w) on the link: tensor in the wire dtype plus int8 scales.
-    wire: a name ('int8-per-channel') or EmiffDetector.wire (('int8', 'per-channel'), None for fp32)."""
-    mode = parse_wire(wire) if isinstance(wire, str) or wire is None else wire
-    dtype, quant = (None, "none") if mode is None else mode
-    C = f_T.shape[0]
-    n_scales = {"none": 0, "per-tensor": 1, "per-channel": C}[quant]
-    return f_T.numel() * _WIRE_ITEMSIZE[dtype] + n_scales * _SCALE_BYTES
-
+from emiff_core.model.detector import EmiffDetector
 
 def load_model(checkpoint, device: torch.device, wire: str | None = None) -> EmiffDetector:
     """A detector from a checkpoint (weights_only), in eval mode on `device`. checkpoint None: the shipped default."""
@@ -53,7 +38,7 @@ def predict_batch(model: EmiffDetector, batch: Batch, no_infra: bool = False) ->
     v = model.cfg.use_vehicle
     out = model.vehicle(batch.veh_img if v else None, batch.veh if v else None, f_T,
                         batch.inf if f_T is not None else None)
-    ab = [transmitted_bytes(f_T[b], model.wire) if f_T is not None else 0 for b in range(B)]
+    ab = [model.wire.tensor_bytes(tuple(f_T[b].shape)) if f_T is not None else 0 for b in range(B)]
     return model.predict(out), ab
 
 

@@ -15,32 +15,22 @@ import torch
 from emiff_core.checkpoint import CheckpointError, load_half_checkpoint
 from emiff_core.data.pipeline import decode_image, prepare_image
 from emiff_core.model.config import ModelConfig
-from emiff_core.model.detector import WIRES
 from emiff_core.model.infra_half import InfraHalf
-from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE, FeatureFrame, encode_frame, frame_format
+from msg_codec.errors import CodecError
+from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE, FeatureFrame, encode_frame
+from msg_codec.quantize import WireSetting
 
 
 class SetupError(ValueError):
     """A node parameter that cannot work (checkpoint, preset, device, wire); one line, names the parameter."""
 
 
-@dataclass(frozen=True)
-class WireSetting:
-    dtype: str          # fp32 | fp16 | int8
-    quant: str | None   # None | per-tensor | per-channel
-    zstd: bool
-
-    @property
-    def format(self) -> str:
-        return frame_format(self.dtype, self.quant, self.zstd)
-
-
 def parse_wire(wire: str, zstd: bool) -> WireSetting:
-    """'int8-per-channel' -> WireSetting('int8', 'per-channel', zstd)."""
-    if wire not in WIRES:
-        raise SetupError(f"parameter wire {wire!r}: expected one of {', '.join(WIRES)}")
-    dtype, _, quant = wire.partition("-")
-    return WireSetting(dtype, quant or None, bool(zstd))
+    """The node's `wire` and `zstd` parameters -> WireSetting; SetupError names the parameter."""
+    try:
+        return WireSetting.parse(wire, zstd)
+    except CodecError as e:
+        raise SetupError(f"parameter {e}") from None
 
 
 def load_model(checkpoint: str, preset: str, device: str) -> tuple[ModelConfig, InfraHalf]:

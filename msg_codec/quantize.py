@@ -18,11 +18,12 @@ Every operation is a single float32 IEEE operation in a fixed order, so wire_sim
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
 
-from msg_codec.errors import InvalidFrame
+from msg_codec.errors import InvalidFrame, InvalidValue
 
 FP16_MAX = 65504.0
 INT8_QMAX = 127  # symmetric range [-127, 127]; -128 is never produced
@@ -67,6 +68,55 @@ def channel_axis(ndim: int) -> int:
         raise InvalidFrame(f"tensor ndim {ndim}: expected (C, H, W) or (B, C, H, W)")
     return ndim - 3
 
+
+
+@dataclass(frozen=True)
+class WireSetting:
+    """How f_T crosses the link, parsed once (`parse`) and used everywhere: the infrastructure node's `wire`
+    and `zstd` parameters, the encoder, training's simulated link (emiff_core/model/wire_sim.py), the AB
+    count of offline inference. fp32 without zstd is the paper's setting."""
+    dtype: WireDtype = WireDtype.FP32
+    quant: QuantMode = QuantMode.NONE
+    zstd: bool = False
+
+    NAMES = ("fp32", "fp16", "int8-per-tensor", "int8-per-channel")
+
+    @classmethod
+    def parse(cls, name: "str | WireSetting | None", zstd: bool = False) -> "WireSetting":
+        """'int8-per-channel' -> WireSetting(INT8, PER_CHANNEL); None -> fp32. InvalidValue for anything else."""
+        if isinstance(name, WireSetting):
+            return name
+        if name is None:
+            name = "fp32"
+        if name not in cls.NAMES:
+            raise InvalidValue(f"wire {name!r}: expected one of {', '.join(cls.NAMES)}")
+        dtype, _, quant = name.partition("-")
+        return cls(WireDtype(dtype), QuantMode(quant or "none"), bool(zstd))
+
+    @property
+    def name(self) -> str:
+        """The parameter spelling: 'fp32', 'fp16', 'int8-per-tensor', 'int8-per-channel'."""
+        return self.dtype.value if self.quant is QuantMode.NONE else f"{self.dtype.value}-{self.quant.value}"
+
+    @property
+    def format(self) -> str:
+        """The CompressedImage `format` of frames sent this way, e.g. 'emiff/v1;int8-per-tensor+zstd'."""
+        from msg_codec.feature_frame import frame_format   # feature_frame imports this module
+        return frame_format(self.dtype, self.quant, self.zstd)
+
+    @property
+    def lossy(self) -> bool:
+        """False for fp32: the vehicle decodes exactly what was sent."""
+        return self.dtype is not WireDtype.FP32
+
+    def tensor_bytes(self, shape: tuple[int, ...]) -> int:
+        """Bytes of a (C, H, W) or (1, C, H, W) tensor on the link before zstd: values in the wire dtype plus one
+        float32 int8 scale per tensor or per channel."""
+        n = 1
+        for d in shape:
+            n *= int(d)
+        n_scales = {QuantMode.NONE: 0, QuantMode.PER_TENSOR: 1, QuantMode.PER_CHANNEL: int(shape[-3])}[self.quant]
+        return n * {WireDtype.FP32: 4, WireDtype.FP16: 2, WireDtype.INT8: 1}[self.dtype] + 4 * n_scales
 
 # ---- fp16 ---------------------------------------------------------------------------------------------------------
 def to_fp16(x: np.ndarray) -> np.ndarray:

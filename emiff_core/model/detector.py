@@ -3,7 +3,8 @@
 The state dict keys are `infra.*` and `vehicle.*`, so each node loads its half from one training
 checkpoint (`split_state_dict`). `wire` simulates what crossing the link does to f_T (codec's
 wire_sim: fp16 rounding or int8 quantisation, straight-through in the backward pass), so a model can be
-trained for the dtype it will be deployed with; None or "fp32" is the paper's setting (§3).
+trained for the dtype it will be deployed with; None or "fp32" (msg_codec.quantize.WireSetting) is the
+paper's setting (§3).
 """
 from __future__ import annotations
 
@@ -11,22 +12,13 @@ from dataclasses import dataclass
 
 from torch import Tensor, nn
 
+from msg_codec.quantize import WireSetting  # the wire setting's one type (numpy only, no ROS)
+
 from .config import ModelConfig
 from .infra_half import InfraHalf
 from .vehicle_half import VehicleHalf
 from .views import ViewBatch
-
-WIRES = ("fp32", "fp16", "int8-per-tensor", "int8-per-channel")
-
-
-def parse_wire(wire: str | None) -> tuple[str, str] | None:
-    """'int8-per-channel' -> ('int8', 'per-channel'); 'fp16' -> ('fp16', 'none'); None/'fp32' -> None."""
-    if wire is None or wire == "fp32":
-        return None
-    if wire not in WIRES:
-        raise ValueError(f"wire {wire!r}: expected None or one of {', '.join(WIRES)}")
-    dtype, _, quant = wire.partition("-")
-    return dtype, quant or "none"
+from .wire_sim import simulate_wire
 
 
 @dataclass
@@ -43,19 +35,18 @@ class EmiffDetector(nn.Module):
     """forward(batch) -> HeadOutput. `batch` is emiff_core.data.pipeline.Batch (or anything with
     veh_img (B, 3, H, W), inf_img (B, 3, H_i, W_i), veh / inf (ViewBatch), optional infra_valid (B,) bool)."""
 
-    def __init__(self, cfg: ModelConfig, wire: str | None = None):
+    def __init__(self, cfg: ModelConfig, wire: "str | WireSetting | None" = None):
         super().__init__()
         self.cfg = cfg
-        self.wire = parse_wire(wire)
+        self.wire = WireSetting.parse(wire)
         self.infra = InfraHalf(cfg) if cfg.use_infra else None
         self.vehicle = VehicleHalf(cfg)
 
     def transmit(self, img_i: Tensor) -> Tensor:
         """The infrastructure half and the simulated link: f_T as the vehicle node would decode it."""
         f_T = self.infra(img_i)                     # (B, c, h, w)
-        if self.wire is not None:
-            from .wire_sim import simulate_wire     # codec's module; only needed for a quantised wire
-            f_T = simulate_wire(f_T, *self.wire)
+        if self.wire.lossy:
+            f_T = simulate_wire(f_T, self.wire.dtype, self.wire.quant)
         return f_T
 
     def forward(self, batch):

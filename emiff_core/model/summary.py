@@ -21,6 +21,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from msg_codec.quantize import WireSetting
+
 from .config import PRESETS, VARIANTS, ModelConfig, resolve
 from .dcn import DeformConv2d
 from .detector import EmiffDetector, PairBatch
@@ -151,7 +153,7 @@ def summarize(cfg: ModelConfig) -> dict:
         "padded_hw": list(input_geometry(cfg)[2]),
         "params_total": p_total, "params_2d": p_2d, "params_2d_paper": p_2d - dcn_w,
         "transmitted_shape": list(f_T.shape) if f_T is not None else None,
-        "transmitted_bytes": f_T.numel() * 4 if f_T is not None else 0,
+        "transmitted_bytes": WireSetting().tensor_bytes(tuple(f_T.shape)) if f_T is not None else 0,   # fp32
         "volume_shape": list(extra["V"].shape), "macs_total": sum(r["macs"] for r in rows.values()),
         "macs_2d": sum(r["macs"] for n, r in rows.items() if n not in in_3d),
         "macs": {r["module"]: r["macs"] for r in ordered}, "modules": ordered,

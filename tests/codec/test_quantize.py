@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from emiff_core.model.wire_sim import simulate_wire
-from msg_codec.errors import InvalidFrame
+from msg_codec.errors import InvalidFrame, InvalidValue
 from msg_codec.quantize import (QuantMode, WireDtype, dequantize_int8, int8_scales, quantize_int8, resolve_modes,
                                 round_trip, to_fp16)
 
@@ -131,3 +131,29 @@ def test_wire_sim_rejects_bad_args():
         simulate_wire(x[0], "fp16", "none")
     with pytest.raises(ValueError, match="fp16 cannot hold"):               # as the encoder refuses it
         simulate_wire(torch.full((1, 1, 1, 2), 7e4), "fp16", "none")
+
+
+def test_wire_setting_is_parsed_once_and_counts_what_the_frame_carries():
+    """WireSetting: the one parser of the wire names (node parameter, --wire of train/eval, the detector), and its
+    tensor_bytes is exactly the payload a frame stores without zstd."""
+    from emiff_core.model.config import resolve
+    from emiff_core.model.detector import EmiffDetector
+    from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE, FeatureFrame, encode_frame
+    from msg_codec.quantize import QuantMode, WireDtype, WireSetting
+    assert WireSetting.parse(None) == WireSetting.parse("fp32") == WireSetting()
+    assert WireSetting.parse("int8-per-channel", zstd=True) == WireSetting(WireDtype.INT8, QuantMode.PER_CHANNEL, True)
+    for name in WireSetting.NAMES:
+        w = WireSetting.parse(name)
+        assert w.name == name and w.lossy == (name != "fp32") and WireSetting.parse(w) is w
+    for bad in ("int4", "int8", "fp16-per-tensor", ""):
+        with pytest.raises(InvalidValue, match=repr(bad)):
+            WireSetting.parse(bad)
+    assert WireSetting.parse("int8-per-tensor", True).format == "emiff/v1;int8-per-tensor+zstd"
+    x = np.random.default_rng(0).normal(size=(1, 3, 5, 7)).astype(np.float32)
+    frame = FeatureFrame(x, np.eye(3), (70, 50), (0.5, 0.5), (20, 28), np.eye(4), 1)
+    for name in WireSetting.NAMES:
+        w = WireSetting.parse(name)
+        data = encode_frame(frame, w.dtype, w.quant, w.zstd)
+        assert w.tensor_bytes(x.shape) == len(data) - HEADER_SIZE - CRC_SIZE, name
+    assert WireSetting().tensor_bytes((1, 1, 68, 120)) == 32640                 # the paper's f_T in fp32
+    assert EmiffDetector(resolve("tiny"), "fp16").wire == WireSetting(WireDtype.FP16)

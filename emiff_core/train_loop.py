@@ -46,7 +46,7 @@ def make_optimizer(model: nn.Module, lr: float, weight_decay: float, backbone_lr
     return torch.optim.AdamW([g for g in groups if g["params"]], lr=lr, weight_decay=weight_decay)
 
 
-def forward_loss(ddp: nn.Module, model: EmiffDetector, batch, wire: str | None = None) -> dict[str, Tensor]:
+def forward_loss(ddp: nn.Module, model: EmiffDetector, batch) -> dict[str, Tensor]:
     """Forward through the (possibly DDP-wrapped) model, then the head loss; adds 'loss' = the sum."""
     out = ddp(batch)
     losses = model.loss(out, batch.gt_boxes)

@@ -44,7 +44,12 @@ from msg_codec.quantize import (QuantMode, WireDtype, dequantize_int8, from_fp16
 MAGIC = b"EMFF"
 VERSION = 1
 FLAG_ZSTD = 0x0001
-_HEADER = struct.Struct("<4sHHBBBB4I9d2I2d2I16dqIII")
+# The header of the layout table above, field by field: (name, struct format, number of values).
+_LAYOUT = (("magic", "4s", 1), ("version", "H", 1), ("flags", "H", 1), ("dtype", "B", 1), ("quant", "B", 1),
+           ("ndim", "B", 1), ("reserved", "B", 1), ("shape", "4I", 4), ("K", "9d", 9), ("image_wh", "2I", 2),
+           ("scale_wh", "2d", 2), ("pad_hw", "2I", 2), ("T_world_cam", "16d", 16), ("stamp_ns", "q", 1),
+           ("seq", "I", 1), ("n_scales", "I", 1), ("payload_len", "I", 1))
+_HEADER = struct.Struct("<" + "".join(fmt for _, fmt, _ in _LAYOUT))
 HEADER_SIZE = _HEADER.size  # 280
 CRC_SIZE = 4
 FORMAT_PREFIX = "emiff"
@@ -137,13 +142,15 @@ def encode_frame(frame: FeatureFrame, dtype: str = "fp32", quant: str | None = N
         qi, scales = quantize_int8(t, q)
         raw, scales = qi.tobytes(), scales.astype("<f4")
     payload = zstandard.ZstdCompressor(level=zstd_level).compress(raw) if zstd else raw
-    shape = tuple(t.shape) + (0,) * (4 - t.ndim)
-    header = _HEADER.pack(
-        MAGIC, VERSION, FLAG_ZSTD if zstd else 0, _DTYPE_CODE[d], _QUANT_CODE[q], t.ndim, 0, *shape,
-        *np.asarray(frame.K, dtype=np.float64).ravel(), *map(int, frame.image_wh),
-        *map(float, frame.scale_wh), *map(int, frame.pad_hw),
-        *np.asarray(frame.T_world_cam, dtype=np.float64).ravel(), int(frame.stamp_ns), int(frame.seq),
-        scales.size, len(payload))
+    fields = {"magic": MAGIC, "version": VERSION, "flags": FLAG_ZSTD if zstd else 0, "dtype": _DTYPE_CODE[d],
+              "quant": _QUANT_CODE[q], "ndim": t.ndim, "reserved": 0, "shape": tuple(t.shape) + (0,) * (4 - t.ndim),
+              "K": np.asarray(frame.K, dtype=np.float64).ravel(), "image_wh": tuple(map(int, frame.image_wh)),
+              "scale_wh": tuple(map(float, frame.scale_wh)), "pad_hw": tuple(map(int, frame.pad_hw)),
+              "T_world_cam": np.asarray(frame.T_world_cam, dtype=np.float64).ravel(),
+              "stamp_ns": int(frame.stamp_ns), "seq": int(frame.seq), "n_scales": scales.size,
+              "payload_len": len(payload)}
+    header = _HEADER.pack(*(v for name, _, n in _LAYOUT
+                            for v in ((fields[name],) if n == 1 else tuple(fields[name]))))
     body = b"".join((header, scales.tobytes(), payload))
     return body + struct.pack("<I", zlib.crc32(body))
 
@@ -155,16 +162,27 @@ class _Header:
     dtype: WireDtype
     quant: QuantMode
     shape: tuple[int, ...]
-    fields: tuple            # the raw unpacked tuple, for the metadata
+    fields: dict             # every header field by name (_LAYOUT), for the metadata
     n_scales: int
     payload_len: int
+
+
+def _unpack_header(mv: memoryview) -> dict:
+    """name -> value (a tuple for the multi-value fields), in _LAYOUT order."""
+    v = _HEADER.unpack_from(mv, 0)
+    out, i = {}, 0
+    for name, _, n in _LAYOUT:
+        out[name] = v[i] if n == 1 else v[i:i + n]
+        i += n
+    return out
 
 
 def _parse_header(mv: memoryview) -> _Header:
     if len(mv) < HEADER_SIZE:
         raise E.FrameTooShort(f"frame is {len(mv)} B, shorter than the {HEADER_SIZE} B header")
-    v = _HEADER.unpack_from(mv, 0)
-    magic, version, flags, dcode, qcode, ndim, reserved = v[:7]
+    f = _unpack_header(mv)
+    magic, version, flags, dcode, qcode, ndim, reserved = (f[k] for k in ("magic", "version", "flags", "dtype",
+                                                                          "quant", "ndim", "reserved"))
     if magic != MAGIC:
         raise E.BadMagic(f"magic {bytes(magic)!r}: expected {MAGIC!r}")
     if version != VERSION:
@@ -178,10 +196,10 @@ def _parse_header(mv: memoryview) -> _Header:
         raise E.BadHeaderField(f"quant {q.value!r} does not go with dtype {d.value!r}")
     if flags & ~FLAG_ZSTD or reserved:
         raise E.BadHeaderField(f"flags 0x{flags:04x} / reserved {reserved}: unknown bits set (known: 0x0001 zstd)")
-    dims = v[7:11]
+    dims = f["shape"]
     if not 3 <= ndim <= 4 or any(dims[ndim:]):
         raise E.ShapeError(f"ndim {ndim} with dims {list(dims)}: expected ndim 3 or 4 and unused slots 0")
-    return _Header(flags, d, q, tuple(dims[:ndim]), v, v[-2], v[-1])
+    return _Header(flags, d, q, tuple(dims[:ndim]), f, f["n_scales"], f["payload_len"])
 
 
 def _check_shape(h: _Header, limits: Limits) -> int:
@@ -257,11 +275,12 @@ def decode_frame(data: bytes | bytearray | memoryview, limits: Limits = Limits()
     payload = mv[off:off + h.payload_len]
     raw = _inflate(payload, raw_size) if h.flags & FLAG_ZSTD else payload
     values = np.frombuffer(raw, dtype=_NP_WIRE[h.dtype]).reshape(h.shape)
-    v = h.fields
-    K, T = np.array(v[11:20], dtype=np.float64).reshape(3, 3), np.array(v[26:42], dtype=np.float64).reshape(4, 4)
+    f = h.fields
+    K = np.array(f["K"], dtype=np.float64).reshape(3, 3)
+    T = np.array(f["T_world_cam"], dtype=np.float64).reshape(4, 4)
     _finite("K", K)
     _finite("T_world_cam", T)
-    _finite("scale_wh", np.array(v[22:24]))
+    _finite("scale_wh", np.array(f["scale_wh"]))
     _finite("scales", scales)
     if (scales < 0).any():
         raise E.InvalidValue(f"scales: negative value {float(scales.min())!r}; symmetric int8 scales are >= 0")
@@ -272,8 +291,8 @@ def decode_frame(data: bytes | bytearray | memoryview, limits: Limits = Limits()
     else:
         tensor = dequantize_int8(values, scales, h.quant)
     _finite("tensor", tensor)
-    return FeatureFrame(tensor=tensor, K=K, image_wh=(v[20], v[21]), scale_wh=(v[22], v[23]),
-                        pad_hw=(v[24], v[25]), T_world_cam=T, stamp_ns=v[42], seq=v[43])
+    return FeatureFrame(tensor=tensor, K=K, image_wh=tuple(f["image_wh"]), scale_wh=tuple(f["scale_wh"]),
+                        pad_hw=tuple(f["pad_hw"]), T_world_cam=T, stamp_ns=f["stamp_ns"], seq=f["seq"])
 
 
 # ---- the CompressedImage carrier -------------------------------------------------------------------------------------

@@ -302,3 +302,17 @@ def test_compressed_image_through_rclpy_serialization():
     back.format = "jpeg"
     with pytest.raises(E.FormatMismatch, match="jpeg"):
         msg_to_frame_bytes(back)
+
+
+def test_header_fields_sit_at_the_documented_offsets():
+    """The named layout (_LAYOUT) is the offset table of the module docstring and docs/architecture.md."""
+    import struct
+    from msg_codec.feature_frame import _LAYOUT, HEADER_SIZE
+    want = {"magic": 0, "version": 4, "flags": 6, "dtype": 8, "quant": 9, "ndim": 10, "reserved": 11, "shape": 12,
+            "K": 28, "image_wh": 100, "scale_wh": 108, "pad_hw": 124, "T_world_cam": 132, "stamp_ns": 260,
+            "seq": 268, "n_scales": 272, "payload_len": 276}
+    fmt, got = "<", {}
+    for name, f, _ in _LAYOUT:
+        got[name] = struct.calcsize(fmt)
+        fmt += f
+    assert got == want and struct.calcsize(fmt) == HEADER_SIZE == 280

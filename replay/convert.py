@@ -10,12 +10,12 @@ and `emiff.pairs` the pair ids, so that a recording of the detections can be sco
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from replay.pairs_meta import METADATA_PAIRS, PairRow, encode_pairs  # noqa: F401  (METADATA_PAIRS: re-exported)
 from msg_codec.topics import (GT_BOXES, INFRA_CAM_POSE, INFRA_IMAGE, INFRA_INFO, VEHICLE_CAM_POSE, VEHICLE_IMAGE,
                               VEHICLE_INFO, VEHICLE_POSE)
 
@@ -37,7 +37,6 @@ VEHICLE_LIDAR_FRAME = "vehicle_lidar"
 WORLD_FRAME = "world"
 
 METADATA_CONVERT = "emiff.convert"
-METADATA_PAIRS = "emiff.pairs"
 
 
 def _image_msg(path: Path, stamp_ns: int, frame_id: str):
@@ -73,10 +72,9 @@ def pair_messages(pair) -> list[tuple[str, int, object]]:
 
 
 def pairs_metadata(pairs) -> dict[str, str]:
-    """Pair ids per vehicle stamp, as JSON: [[vehicle_stamp_ns, vehicle_id, infra_id, infra_stamp_ns], ...]."""
-    rows = [[int(p.vehicle_stamp_us) * 1000, p.vehicle_id, p.infra_id, int(p.infra_stamp_us) * 1000] for p in pairs]
-    return {"columns": "vehicle_stamp_ns,vehicle_id,infra_id,infra_stamp_ns", "pairs": json.dumps(rows),
-            "count": str(len(rows))}
+    """The `emiff.pairs` record of these pairs (replay/pairs_meta.py)."""
+    return encode_pairs([PairRow(int(p.vehicle_stamp_us) * 1000, p.vehicle_id, p.infra_id,
+                                 int(p.infra_stamp_us) * 1000) for p in pairs])
 
 
 def convert(root: str | Path, out: str | Path, split: str = "all", split_file: str | None = None,

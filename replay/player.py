@@ -13,7 +13,6 @@ needs all of them.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import threading
 import time
@@ -132,11 +131,8 @@ def _vehicle_stamps(pairs_meta: dict[str, str] | None, path: str) -> list[int]:
     """Vehicle stamps from the converter's `emiff.pairs` metadata (replay/convert.py), [] without it."""
     if pairs_meta is None:
         return []
-    try:
-        return [int(row[0]) for row in json.loads(pairs_meta["pairs"])]
-    except (KeyError, ValueError, TypeError, IndexError) as e:
-        raise McapIOError(f"{path}: metadata emiff.pairs is malformed ({e!r}); expected a JSON list of "
-                          f"[vehicle_stamp_ns, vehicle_id, infra_id, infra_stamp_ns]") from e
+    from replay.pairs_meta import decode_pairs
+    return [row.vehicle_stamp_ns for row in decode_pairs(pairs_meta, path)]
 
 
 class Player:

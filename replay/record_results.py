@@ -10,7 +10,6 @@ with the pair's infrastructure stamp; 0 for a vehicle-only frame or when ab_from
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,7 +17,7 @@ import numpy as np
 
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE
 from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE
-from replay.convert import METADATA_PAIRS
+from replay.pairs_meta import METADATA_PAIRS, PairRow, decode_pairs
 from replay.mcap_io import McapIOError, exact_cdr, iter_raw, msg_class, read_metadata
 
 VEHICLE_NODE, INFRA_NODE = "emiff_vehicle_node", "emiff_infra_node"
@@ -42,12 +41,12 @@ class Recording:
     frames: list[FrameRecord]                                    # detections in recorded order, first per stamp
     features: dict[int, tuple[int, int]] = field(default_factory=dict)   # stamp -> (payload B, message B)
     infra_diag: list[dict[str, str]] = field(default_factory=list)
-    pairs: list[list] = field(default_factory=list)              # the emiff.pairs rows
+    pairs: list[PairRow] = field(default_factory=list)           # the emiff.pairs rows
     duplicates: int = 0                                          # detections of a stamp seen before
     unknown: int = 0                                             # detections whose stamp is no pair's
 
 
-def pairs_table(path, pairs_from=None) -> list[list]:
+def pairs_table(path, pairs_from=None) -> list[PairRow]:
     """The emiff.pairs rows of `path`, else of `pairs_from`; RecordResultsError if neither has them."""
     for src in (path, pairs_from):
         if src is None:
@@ -55,11 +54,9 @@ def pairs_table(path, pairs_from=None) -> list[list]:
         meta = read_metadata(src).get(METADATA_PAIRS)
         if meta is not None:
             try:
-                rows = json.loads(meta["pairs"])
-                return [[int(r[0]), str(r[1]), str(r[2]), int(r[3])] for r in rows]
-            except (KeyError, ValueError, TypeError, IndexError) as e:
-                raise RecordResultsError(f"{src}: metadata {METADATA_PAIRS!r} is malformed ({e}); expected JSON "
-                                         "rows [vehicle_stamp_ns, vehicle_id, infra_id, infra_stamp_ns]") from None
+                return decode_pairs(meta, str(src))
+            except McapIOError as e:
+                raise RecordResultsError(str(e)) from None
     raise RecordResultsError(f"{path}: no {METADATA_PAIRS!r} metadata to map detection stamps to frame ids; "
                              "pass the converted input MCAP as pairs_from (emiff demo recordings carry it)")
 
@@ -70,7 +67,7 @@ def read_recording(path, pairs_from=None) -> Recording:
     from msg_codec.diagnostics import diagnostic_values
     from msg_codec.markers import marker_array_to_boxes
     rows = pairs_table(path, pairs_from)
-    ids = {r[0]: r[1] for r in rows}
+    ids = {r.vehicle_stamp_ns: r.vehicle_id for r in rows}
     rec, vdiag, seen = Recording([], pairs=rows), {}, set()
     for m in iter_raw(path, [DETECTIONS, FEATURE, DIAGNOSTICS]):
         msg = deserialize_message(m.data, msg_class(m.type_name))
@@ -115,7 +112,7 @@ def mcap_to_results(mcap_path, out_dir, ab_from_features: bool = True, pairs_fro
     if not rec.frames:
         raise RecordResultsError(f"{mcap_path}: no {DETECTIONS} message with a known frame stamp "
                                  f"({rec.unknown} with unknown stamps)")
-    infra_stamp = {r[0]: r[3] for r in rec.pairs}
+    infra_stamp = {r.vehicle_stamp_ns: r.infra_stamp_ns for r in rec.pairs}
     out = Path(out_dir)
     for fr in rec.frames:
         ab = ab_cost(fr, rec, infra_stamp) if ab_from_features else 0

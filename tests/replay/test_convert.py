@@ -177,3 +177,18 @@ def test_reader_errors_are_one_line_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("emiff convert:") and len(err.splitlines()) == 1 and "nowhere" in err
     assert not (tmp_path / "o.mcap").exists()
+
+
+def test_pairs_metadata_round_trip_and_bad_rows():
+    """replay/pairs_meta.py: the one writer and reader of the emiff.pairs record."""
+    from replay.mcap_io import McapIOError
+    from replay.pairs_meta import PairRow, decode_pairs, encode_pairs
+    rows = [PairRow(1_626_247_179_676_000_000, "015438", "000084", 1_626_247_179_640_000_000),
+            PairRow(1_626_247_179_776_000_000, "015439", "000085", 1_626_247_179_740_000_000)]
+    meta = encode_pairs(rows)
+    assert meta["columns"] == "vehicle_stamp_ns,vehicle_id,infra_id,infra_stamp_ns" and meta["count"] == "2"
+    assert json.loads(meta["pairs"])[0] == [1_626_247_179_676_000_000, "015438", "000084", 1_626_247_179_640_000_000]
+    assert decode_pairs(meta, "x.mcap") == rows
+    for bad in ({}, {"pairs": "not json"}, {"pairs": "[[1, 2]]"}, {"pairs": '[["a", "b", "c", "d"]]'}):
+        with pytest.raises(McapIOError, match="x.mcap: metadata emiff.pairs is malformed"):
+            decode_pairs(bad, "x.mcap")

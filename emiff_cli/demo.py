@@ -124,11 +124,11 @@ def summarize(mcap: Path, pairs, results_dir: Path) -> tuple[dict, object]:
     from emiff_core.results import read_results
     from replay.record_results import mcap_to_results, read_recording
     rec = read_recording(mcap)
-    vd = [f.diag or {} for f in rec.frames]
-    fused = sum(d.get("fused") == "1" for d in vd)
-    lat = {f"vehicle.{k}": _pct([float(d[k]) for d in vd if k in d])
+    vd = [f.diag.timings_ms for f in rec.frames if f.diag is not None]
+    fused = sum(f.diag is not None and f.diag.fused for f in rec.frames)
+    lat = {f"vehicle.{k}": _pct([d[k] for d in vd if k in d])
            for k in ("decode_ms", "prepare_ms", "model_ms", "frame_ms", "waited_ms")}
-    lat.update({f"infra.{k}": _pct([float(d[k]) for d in rec.infra_diag if k in d])
+    lat.update({f"infra.{k}": _pct([d.timings_ms[k] for d in rec.infra_diag if k in d.timings_ms])
                 for k in ("decode_ms", "prepare_ms", "model_ms", "encode_ms", "frame_ms")})
     feats = list(rec.features.values())
     res, _, _, _ = score(pairs, read_results(mcap_to_results(mcap, results_dir)), "dair")

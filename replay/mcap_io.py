@@ -56,7 +56,8 @@ def message_stamp_ns(msg) -> int | None:
         header = markers[0].header if markers else None
     if header is None or not hasattr(header, "stamp"):
         return None
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+    from msg_codec.camera import stamp_to_ns   # ROS message modules: loaded once a message is in hand
+    return stamp_to_ns(header.stamp)
 
 
 def exact_cdr(data: bytes, cls: type, msg=None) -> bytes:

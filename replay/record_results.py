@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,7 +21,9 @@ from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE
 from replay.pairs_meta import METADATA_PAIRS, PairRow, decode_pairs
 from replay.mcap_io import McapIOError, exact_cdr, iter_raw, msg_class, read_metadata
 
-VEHICLE_NODE, INFRA_NODE = "emiff_vehicle_node", "emiff_infra_node"
+if TYPE_CHECKING:   # the ROS message modules load only when a recording is read
+    from msg_codec.diagnostics import FrameDiagnostics
+
 
 
 class RecordResultsError(ValueError):
@@ -33,14 +36,14 @@ class FrameRecord:
     vehicle_id: str
     boxes: np.ndarray            # (N, 7) vehicle_lidar
     scores: np.ndarray           # (N,)
-    diag: dict[str, str] | None  # the vehicle node's /diagnostics values for this frame
+    diag: FrameDiagnostics | None  # the vehicle node's /diagnostics record for this frame
 
 
 @dataclass
 class Recording:
     frames: list[FrameRecord]                                    # detections in recorded order, first per stamp
     features: dict[int, tuple[int, int]] = field(default_factory=dict)   # stamp -> (payload B, message B)
-    infra_diag: list[dict[str, str]] = field(default_factory=list)
+    infra_diag: list[FrameDiagnostics] = field(default_factory=list)
     pairs: list[PairRow] = field(default_factory=list)           # the emiff.pairs rows
     duplicates: int = 0                                          # detections of a stamp seen before
     unknown: int = 0                                             # detections whose stamp is no pair's
@@ -64,7 +67,8 @@ def pairs_table(path, pairs_from=None) -> list[PairRow]:
 def read_recording(path, pairs_from=None) -> Recording:
     """Detections, the nodes' diagnostics and the feature sizes of a recording."""
     from rclpy.serialization import deserialize_message
-    from msg_codec.diagnostics import diagnostic_values
+    from msg_codec.camera import stamp_to_ns
+    from msg_codec.diagnostics import INFRA_NODE, VEHICLE_NODE, read_frame_diagnostics
     from msg_codec.markers import marker_array_to_boxes
     rows = pairs_table(path, pairs_from)
     ids = {r.vehicle_stamp_ns: r.vehicle_id for r in rows}
@@ -72,14 +76,13 @@ def read_recording(path, pairs_from=None) -> Recording:
     for m in iter_raw(path, [DETECTIONS, FEATURE, DIAGNOSTICS]):
         msg = deserialize_message(m.data, msg_class(m.type_name))
         if m.topic == DIAGNOSTICS:
-            names = {s.name for s in msg.status}
-            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-            if VEHICLE_NODE in names:
-                vdiag.setdefault(stamp, diagnostic_values(msg, VEHICLE_NODE))
-            if INFRA_NODE in names:
-                rec.infra_diag.append(diagnostic_values(msg, INFRA_NODE))
+            v, i = read_frame_diagnostics(msg, VEHICLE_NODE), read_frame_diagnostics(msg, INFRA_NODE)
+            if v is not None:
+                vdiag.setdefault(v.stamp_ns, v)
+            if i is not None:
+                rec.infra_diag.append(i)
         elif m.topic == FEATURE:
-            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            stamp = stamp_to_ns(msg.header.stamp)
             rec.features.setdefault(stamp, (len(msg.data) - HEADER_SIZE - CRC_SIZE, len(exact_cdr(m.data, type(msg)))))
         else:
             boxes, scores, stamp = marker_array_to_boxes(msg)
@@ -97,8 +100,8 @@ def read_recording(path, pairs_from=None) -> Recording:
 
 def ab_cost(fr: FrameRecord, rec: Recording, infra_stamp: dict[int, int]) -> int:
     """Feature payload bytes used for this frame (0 when vehicle-only)."""
-    if fr.diag is not None and "feature_payload_bytes" in fr.diag:
-        return int(float(fr.diag["feature_payload_bytes"]))
+    if fr.diag is not None and "feature_payload_bytes" in fr.diag.values:
+        return fr.diag.feature_payload_bytes
     return rec.features.get(infra_stamp.get(fr.stamp_ns, -1), (0, 0))[0]
 
 

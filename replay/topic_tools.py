@@ -135,12 +135,13 @@ class _Bw(_Tool):
 def _field_summary(msg, depth: int = 0, max_depth: int = 2) -> list[str]:
     """One line per field; sequences as their length (and values when short), nested messages indented."""
     lines = []
+    from msg_codec.camera import stamp_to_ns
     pad = "  " * depth
     for name in msg.get_fields_and_field_types():
         v = getattr(msg, name)
         if hasattr(v, "get_fields_and_field_types"):
             if name == "stamp" or (hasattr(v, "sec") and hasattr(v, "nanosec")):
-                lines.append(f"{pad}{name}: {int(v.sec) * 1_000_000_000 + int(v.nanosec)} ns")
+                lines.append(f"{pad}{name}: {stamp_to_ns(v)} ns")
             elif depth < max_depth:
                 lines.append(f"{pad}{name}:")
                 lines.extend(_field_summary(v, depth + 1, max_depth))

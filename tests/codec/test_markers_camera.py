@@ -201,3 +201,24 @@ def test_diagnostics_round_trip():
         diagnostic_array(0, "n", 0, "", {"x": [1, 2]})
     with pytest.raises(ValueError):
         diagnostic_array(0, "n", 7, "", {})
+
+
+def test_frame_diagnostics_read_back_typed():
+    from msg_codec.diagnostics import VEHICLE_NODE, read_frame_diagnostics
+    vals = {"decode_ms": 1.5, "model_ms": 812.25, "fused": 1, "reason": "fused (re-used feature)", "boxes": 3,
+            "feature_stamp_ns": STAMP - 40_000_000, "feature_age_ms": 40.0, "feature_payload_bytes": 3840,
+            "feature_frame_bytes": 4124, "frames_fused": 7, "io_s": 0.25}
+    msg = cdr(diagnostic_array(STAMP, VEHICLE_NODE, Level.OK, "fused", vals))
+    d = read_frame_diagnostics(msg, VEHICLE_NODE)
+    assert (d.node, d.stamp_ns, d.level, d.message) == (VEHICLE_NODE, STAMP, Level.OK, "fused")
+    assert d.fused and d.reason == "fused (re-used feature)" and d.boxes == 3
+    assert (d.feature_stamp_ns, d.feature_age_ms) == (STAMP - 40_000_000, 40.0)
+    assert (d.feature_payload_bytes, d.feature_frame_bytes, d.count("frames_fused")) == (3840, 4124, 7)
+    assert d.timings_ms == {"decode_ms": 1.5, "model_ms": 812.25, "feature_age_ms": 40.0}
+    assert d.count("not_there") == 0 and read_frame_diagnostics(msg, "emiff_infra_node") is None
+    alone = read_frame_diagnostics(cdr(diagnostic_array(STAMP, VEHICLE_NODE, Level.WARN, "vehicle-only",
+                                                        {"fused": 0, "feature_stamp_ns": -1})), VEHICLE_NODE)
+    assert not alone.fused and alone.level == Level.WARN and alone.feature_payload_bytes == 0
+    bad = read_frame_diagnostics(cdr(diagnostic_array(STAMP, VEHICLE_NODE, 0, "", {"boxes": "many"})), VEHICLE_NODE)
+    with pytest.raises(InvalidValue, match="boxes='many'"):
+        bad.boxes

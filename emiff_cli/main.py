@@ -15,7 +15,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("replay.player", "publish an MCAP's topics with the recorded timing"),
     "record": ("replay.record", "record topics to an MCAP"),
     "topic": ("replay.topic_tools", "topic list|hz|bw|echo (the ros2 command is not on PyPI)"),
-    "model": ("emiff_core.model.summary", "print a preset's shapes, parameters, MACs and transmitted bytes"),
+    "model": ("emiff_cli.model_cmd", "print a preset's shapes, parameters, MACs and transmitted bytes"),
+    "checkpoint": ("emiff_cli.checkpoint_cmd", "export a training checkpoint for shipping, or show one"),
     "train": ("emiff_core.train", "train a preset/variant on a DAIR-V2X-C folder"),
     "eval": ("emiff_cli.eval_cmd", "score a checkpoint, result JSONs or a recording with the DAIR-V2X protocol"),
     "demo": ("emiff_cli.demo", "the one-command demo: sample, convert, both nodes, replay, summary"),
@@ -24,7 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 
 def _usage() -> str:
     lines = ["usage: emiff SUBCOMMAND [options]   (emiff SUBCOMMAND --help for its options)", "", "subcommands:"]
-    lines += [f"  {name:<8} {text}" for name, (_, text) in SUBCOMMANDS.items()]
+    lines += [f"  {name:<10} {text}" for name, (_, text) in SUBCOMMANDS.items()]
     return "\n".join(lines)
 
 

@@ -109,37 +109,3 @@ def export_checkpoint(src, dst, half: bool = True) -> Path:
 
     keep = {"exported_from": str(src), "step": extra.get("step"), "args": extra.get("args", {})}
     return save_checkpoint(dst, _Holder(), cfg, keep, half=half)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """python -m emiff_core.checkpoint export SRC DST [--fp32]  |  python -m emiff_core.checkpoint show PATH"""
-    import argparse
-    import json
-    import sys
-    p = argparse.ArgumentParser(prog="python -m emiff_core.checkpoint")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    e = sub.add_parser("export", help="strip a training checkpoint for shipping (fp16 storage unless --fp32)")
-    e.add_argument("src")
-    e.add_argument("dst")
-    e.add_argument("--fp32", action="store_true")
-    s = sub.add_parser("show", help="print a checkpoint's config and extra (no tensors)")
-    s.add_argument("path")
-    a = p.parse_args(argv)
-    try:
-        if a.cmd == "export":
-            out = export_checkpoint(a.src, a.dst, half=not a.fp32)
-            print(f"{out} ({out.stat().st_size / 2**20:.1f} MiB)")
-        else:
-            cfg, state, extra = load_checkpoint(a.path)
-            info = {"config": cfg.to_dict(), "tensors": len(state),
-                    "params": int(sum(v.numel() for v in state.values() if v.is_floating_point())),
-                    "extra": {k: v for k, v in extra.items() if k not in ("optimizer", "scheduler")}}
-            print(json.dumps(info, indent=2, default=str))
-    except CheckpointError as err:
-        print(f"emiff checkpoint: {err}", file=sys.stderr)
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

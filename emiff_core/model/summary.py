@@ -14,8 +14,6 @@ weights, which mmcv's counter skips (spec/emiff_model.md §11).
 """
 from __future__ import annotations
 
-import argparse
-import json
 import math
 
 import torch
@@ -23,7 +21,7 @@ from torch import Tensor, nn
 
 from msg_codec.quantize import WireSetting
 
-from .config import PRESETS, VARIANTS, ModelConfig, resolve
+from .config import ModelConfig
 from .dcn import DeformConv2d
 from .detector import EmiffDetector, PairBatch
 from .views import ViewBatch
@@ -172,28 +170,3 @@ def format_table(s: dict) -> str:
               "(conv/linear/deform/BN; grid_sample, pooling, upsampling not counted)",
               f"transmitted f_T: {s['transmitted_shape']} = {s['transmitted_bytes']:,} B as fp32"]
     return "\n".join(lines)
-
-
-def _image(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--image {text!r}: expected WxH, e.g. 960x540") from None
-    if w <= 0 or h <= 0:
-        raise argparse.ArgumentTypeError(f"--image {text!r}: width and height must be positive")
-    return w, h
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="emiff model", description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default="paper", choices=list(PRESETS))
-    p.add_argument("--variant", default="emiff", choices=list(VARIANTS))
-    p.add_argument("--image", type=_image, default=None, help="resize target WxH (default: the preset's)")
-    p.add_argument("--json", action="store_true", help="also print one JSON object as the last line")
-    args = p.parse_args(argv)
-    over = {"image_size": args.image} if args.image else {}
-    s = summarize(resolve(args.preset, args.variant, **over))
-    print(format_table(s))
-    if args.json:
-        print(json.dumps({k: v for k, v in s.items() if k != "modules"}))
-    return 0

@@ -9,7 +9,7 @@ from emiff_core.model.config import resolve
 from emiff_core.model.fpn import FPN
 from emiff_core.model.mca import MFC
 from emiff_core.model.multiscale import MultiScaleBlock
-from emiff_core.model.summary import main as summary_main
+from emiff_cli.model_cmd import main as summary_main
 from emiff_core.model.summary import summarize
 
 

@@ -15,7 +15,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage
 
 from diagnostic_msgs.msg import DiagnosticArray
 from emiff_infra_node import core
-from msg_codec.camera import camera_info_arrays, pose_to_T, stamp_to_ns
+from msg_codec.camera import camera_T_world, camera_info_arrays, stamp_to_ns
 from msg_codec.diagnostics import Level, diagnostic_array
 from msg_codec.errors import CodecError
 from msg_codec.feature_frame import frame_to_msg
@@ -68,7 +68,8 @@ class InfraNode(Node):
     def on_frame(self, m, t0: float) -> None:
         try:
             K, _, w, h = camera_info_arrays(m["info"])
-            inp = core.InfraInput(bytes(m["image"].data), K, (w, h), pose_to_T(m["pose"]), m.stamp_ns)
+            T_world_cam = camera_T_world(m["info"], m["pose"])    # exact affine camera: pose + CameraInfo r
+            inp = core.InfraInput(bytes(m["image"].data), K, (w, h), T_world_cam, m.stamp_ns)
             out = core.run_infra(self.cfg, self.model, inp, self.seq, self.wire)
         except (CodecError, ValueError) as e:  # a bad camera message or image: skip the frame, stay up
             self.get_logger().error(f"frame at stamp {m.stamp_ns} skipped: {type(e).__name__}: {e}")

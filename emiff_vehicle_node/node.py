@@ -21,7 +21,7 @@ from visualization_msgs.msg import MarkerArray
 from emiff_core.model.detections import Detections
 from emiff_vehicle_node import core
 from emiff_vehicle_node.pairing import Pairing
-from msg_codec.camera import camera_info_arrays, pose_to_T, stamp_to_ns
+from msg_codec.camera import camera_T_world, camera_info_arrays, pose_to_T, stamp_to_ns
 from msg_codec.diagnostics import Level, diagnostic_array
 from msg_codec.errors import CodecError
 from msg_codec.feature_frame import msg_to_frame_bytes
@@ -108,7 +108,8 @@ class VehicleNode(Node):
         m, feature = job.frame, job.feature
         try:
             K, _, _, _ = camera_info_arrays(m["info"])
-            inp = core.VehicleInput(bytes(m["image"].data), K, pose_to_T(m["cam_pose"]), pose_to_T(m["pose"]), m.stamp_ns)
+            T_world_cam = camera_T_world(m["info"], m["cam_pose"])   # exact affine camera: pose + CameraInfo r
+            inp = core.VehicleInput(bytes(m["image"].data), K, T_world_cam, pose_to_T(m["pose"]), m.stamp_ns)
             out = core.run_vehicle(self.cfg, self.model, inp, feature)
             dets, values = out.detections, dict(out.timings_ms)
         except (CodecError, ValueError, RuntimeError) as e:  # one bad frame: publish no boxes, stay up

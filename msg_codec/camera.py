@@ -5,6 +5,14 @@ uint32 nanosec). Poses are float64 end to end (world translations are in the tho
 
 The quaternion helpers are re-stated here because msg_codec must not import emiff_core; they follow the same
 convention as emiff_core/geometry/transforms.py: (x, y, z, w), w >= 0.
+
+Non-rigid cameras (docs/dataset.md): a released camera calibration may map world -> camera with a 3x3 part
+A that is not a rotation (the infrastructure camera has det ~0.81). A PoseStamped holds only a rigid pose,
+so `split_camera` takes the left polar decomposition A = S·R (S = (A·Aᵀ)^½ symmetric positive definite, R a
+rotation): `…/camera/pose` is the rigid frame c' with X_c' = R·X_w + S⁻¹·t, and CameraInfo `r` carries S
+row-major, so that pixels = K·S·X_c' are the released projection. `join_camera` rebuilds the exact affine
+T_world<-camera from the two messages. Where S is the identity to 1e-5 (a rigid calibration), r is I and
+c' is the camera itself.
 """
 from __future__ import annotations
 
@@ -83,6 +91,41 @@ def quat_to_rotation(q: np.ndarray) -> np.ndarray:
     ])
 
 
+# ---- non-rigid cameras ---------------------------------------------------------------------------------------------
+RIGID_TOL = 1e-5   # |S - I| below this: a rigid calibration, r = I
+
+
+def split_camera(T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Affine (4, 4) T_world<-camera as released -> (rigid (4, 4) T_world<-c', S (3, 3)), see the module doc.
+
+    Raises MessageFieldError for a non-finite, singular or reflecting camera map."""
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise MessageFieldError(f"camera pose T: expected finite (4, 4), got {T.shape}")
+    if not np.linalg.det(T[:3, :3]) > 1e-9:
+        raise MessageFieldError(f"camera pose T: 3x3 part has det {np.linalg.det(T[:3, :3]):.3g}; expected > 0")
+    T_cam_world = np.linalg.inv(T)
+    A, t = T_cam_world[:3, :3], T_cam_world[:3, 3]                # X_c = A·X_w + t
+    U, sigma, Vt = np.linalg.svd(A)
+    S = U @ np.diag(sigma) @ U.T                                  # (A·Aᵀ)^½
+    R = U @ Vt                                                    # proper: det A > 0
+    if np.abs(S - np.eye(3)).max() < RIGID_TOL:
+        S = np.eye(3)
+    T_c_world = np.eye(4)
+    T_c_world[:3, :3], T_c_world[:3, 3] = R, np.linalg.solve(S, t)
+    T_world_c = np.eye(4)
+    T_world_c[:3, :3], T_world_c[:3, 3] = R.T, -R.T @ T_c_world[:3, 3]
+    return T_world_c, 0.5 * (S + S.T)
+
+
+def join_camera(T_world_c: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """(rigid T_world<-c' from the pose message, S from CameraInfo r) -> affine (4, 4) T_world<-camera."""
+    T_c_world = np.linalg.inv(np.asarray(T_world_c, dtype=np.float64))
+    T_cam_world = np.eye(4)
+    T_cam_world[:3, :] = np.asarray(S, dtype=np.float64) @ T_c_world[:3, :]   # X_c = S·X_c'
+    return np.linalg.inv(T_cam_world)
+
+
 # ---- PoseStamped -----------------------------------------------------------------------------------------------------
 def pose_msg(T: np.ndarray, stamp_ns: int, frame_id: str = "world") -> PoseStamped:
     """(4, 4) T_frame<-child -> PoseStamped (the child's pose in `frame_id`). The rotation is orthonormalised
@@ -113,8 +156,9 @@ def pose_to_T(msg: PoseStamped) -> np.ndarray:
 
 # ---- CameraInfo --------------------------------------------------------------------------------------------------------
 def camera_info_msg(K: np.ndarray, D: np.ndarray, width: int, height: int, stamp_ns: int,
-                    frame_id: str) -> CameraInfo:
-    """K (3, 3), D (plumb_bob: k1 k2 p1 p2 k3, DAIR `cam_D`), image size -> CameraInfo with P = [K 0], R = I."""
+                    frame_id: str, S: np.ndarray | None = None) -> CameraInfo:
+    """K (3, 3), D (plumb_bob: k1 k2 p1 p2 k3, DAIR `cam_D`), image size -> CameraInfo with P = [K 0] and
+    r = S (the residual of a non-rigid camera, split_camera), identity by default."""
     K = np.asarray(K, dtype=np.float64)
     D = np.asarray(D, dtype=np.float64).ravel()
     if K.shape != (3, 3) or not np.isfinite(K).all():
@@ -130,7 +174,8 @@ def camera_info_msg(K: np.ndarray, D: np.ndarray, width: int, height: int, stamp
     msg.distortion_model = "plumb_bob"
     msg.d = D.tolist()
     msg.k = K.ravel()
-    msg.r = np.eye(3).ravel()
+    S = np.eye(3) if S is None else np.asarray(S, dtype=np.float64)
+    msg.r = _check_r(S, "camera S").ravel()
     msg.p = np.hstack([K, np.zeros((3, 1))]).ravel()
     return msg
 
@@ -144,3 +189,27 @@ def camera_info_arrays(msg: CameraInfo) -> tuple[np.ndarray, np.ndarray, int, in
     if K[2, 2] == 0:
         raise MessageFieldError(f"CameraInfo k {K.ravel().tolist()}: all zero (uncalibrated camera)")
     return K, D, int(msg.width), int(msg.height)
+
+
+def _check_r(S: np.ndarray, what: str) -> np.ndarray:
+    """S (3, 3) must be finite, symmetric and positive definite (a left polar factor)."""
+    if S.shape != (3, 3) or not np.isfinite(S).all():
+        raise MessageFieldError(f"{what} {S.ravel().tolist()}: expected 9 finite values")
+    if np.abs(S - S.T).max() > 1e-9 * max(1.0, np.abs(S).max()) or not np.linalg.eigvalsh(S).min() > 1e-9:
+        raise MessageFieldError(f"{what} {S.ravel().tolist()}: expected a symmetric positive definite 3x3 "
+                                "(identity for a rigid camera)")
+    return S
+
+
+def camera_info_r(msg: CameraInfo) -> np.ndarray:
+    """CameraInfo r -> S (3, 3) float64: the non-rigid residual of the camera (identity when rigid).
+    An all-zero r (a CameraInfo whose r was never set) is read as the identity."""
+    r = np.array(msg.r, dtype=np.float64)
+    if r.size == 9 and not r.any():
+        return np.eye(3)
+    return _check_r(np.array(msg.r, dtype=np.float64).reshape(3, 3), "CameraInfo r")
+
+
+def camera_T_world(info: CameraInfo, pose: PoseStamped) -> np.ndarray:
+    """The exact affine T_world<-camera (4, 4) from a camera's CameraInfo (r) and its pose message."""
+    return join_camera(pose_to_T(pose), camera_info_r(info))

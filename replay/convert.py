@@ -3,6 +3,8 @@
 
 Each pair gives 8 messages: vehicle image/camera_info/camera pose/vehicle pose and GT at the vehicle
 image_timestamp, infrastructure image/camera_info/camera pose at the infrastructure image_timestamp.
+A camera whose released calibration is not rigid travels as pose = the rigid frame of its left polar
+decomposition and CameraInfo r = the residual S (msg_codec/camera.py, docs/dataset.md).
 A pair's messages are sorted by log time; pairs follow data_info order (spec/dair_v2x.md §4), so a
 replay gives the frames in the order the evaluation uses. Metadata `emiff.convert` keeps the arguments
 and `emiff.pairs` the pair ids, so that a recording of the detections can be scored later.
@@ -58,21 +60,23 @@ def _image_msg(path: Path, stamp_ns: int, frame_id: str):
 
 def pair_messages(pair) -> list[tuple[str, int, object]]:
     """One PairSample -> [(topic, stamp_ns, rclpy message)] sorted by stamp (stable: vehicle side first at ties)."""
-    from msg_codec.camera import camera_info_msg, pose_msg
+    from msg_codec.camera import camera_info_msg, pose_msg, split_camera
     from msg_codec.markers import boxes_to_marker_array
     v_ns = int(pair.vehicle_stamp_us) * 1000
     i_ns = int(pair.infra_stamp_us) * 1000
     vc, ic = pair.vehicle_cam, pair.infra_cam
+    # a camera calibrated as a non-rigid map travels as its rigid part (pose) and residual S (CameraInfo r)
+    (T_world_vc, S_v), (T_world_ic, S_i) = split_camera(vc.T_world_cam), split_camera(ic.T_world_cam)
     boxes = np.asarray(pair.gt_boxes, dtype=np.float64).reshape(-1, 7)  # (N, 7) vehicle_lidar
     out = [
         (VEHICLE_IMAGE, v_ns, _image_msg(Path(pair.vehicle_image), v_ns, VEHICLE_CAMERA_FRAME)),
-        (VEHICLE_INFO, v_ns, camera_info_msg(vc.K, vc.D, vc.width, vc.height, v_ns, VEHICLE_CAMERA_FRAME)),
-        (VEHICLE_CAM_POSE, v_ns, pose_msg(vc.T_world_cam, v_ns, WORLD_FRAME)),
+        (VEHICLE_INFO, v_ns, camera_info_msg(vc.K, vc.D, vc.width, vc.height, v_ns, VEHICLE_CAMERA_FRAME, S_v)),
+        (VEHICLE_CAM_POSE, v_ns, pose_msg(T_world_vc, v_ns, WORLD_FRAME)),
         (VEHICLE_POSE, v_ns, pose_msg(pair.T_world_vehicle_lidar, v_ns, WORLD_FRAME)),
         (GT_BOXES, v_ns, boxes_to_marker_array(boxes, np.ones(len(boxes)), v_ns, VEHICLE_LIDAR_FRAME, ns="car")),
         (INFRA_IMAGE, i_ns, _image_msg(Path(pair.infra_image), i_ns, INFRA_CAMERA_FRAME)),
-        (INFRA_INFO, i_ns, camera_info_msg(ic.K, ic.D, ic.width, ic.height, i_ns, INFRA_CAMERA_FRAME)),
-        (INFRA_CAM_POSE, i_ns, pose_msg(ic.T_world_cam, i_ns, WORLD_FRAME)),
+        (INFRA_INFO, i_ns, camera_info_msg(ic.K, ic.D, ic.width, ic.height, i_ns, INFRA_CAMERA_FRAME, S_i)),
+        (INFRA_CAM_POSE, i_ns, pose_msg(T_world_ic, i_ns, WORLD_FRAME)),
     ]
     return sorted(out, key=lambda m: m[1])
 

@@ -10,7 +10,11 @@ splits: §4; ground truth: §5.1; VIC-Async-k: §8. Poses (T_a_b maps b -> a, tr
       are that infra frame's `relative_error` ("" -> 0), or the pair's `system_error_offset` where the
       file has no `relative_error` (as Coord_transformation and EMIFF's world2inf_lidar do).
 
-Every calibration rotation is orthonormalised (nearest rotation, SVD) in parse.rotation(). Reading never
+Every calibration matrix is kept exactly as released (float64) and used as a general affine map
+(parse.affine(), transforms.inv_T is a true inverse): the released infrastructure virtuallidar_to_camera
+is not a rotation (det ~0.81) and still projects the labels correctly. A singular, non-finite or
+reflecting matrix is a one-line DatasetError. One vehicle frame in two cooperative pairs: the first pair
+in data_info order is kept, the others are counted in one warning (docs/dataset.md). Reading never
 writes anything. Derived calibration is memoised by file path, so loading the 9k pairs of a full release
 reads each file once.
 """
@@ -25,7 +29,7 @@ import numpy as np
 from emiff_core.data.errors import DatasetError
 from emiff_core.data.jpeg import jpeg_size
 from emiff_core.data.parse import (describe, field, flat, frame_id, matrices, matrix, number, number_or_zero,
-                                   read_json_dict, read_json_list, rigid, stamp_us, text)
+                                   read_json_dict, read_json_list, affine, stamp_us, text)
 from emiff_core.data.splits import cooperative_split_ids, resolve_split_file
 from emiff_core.data.types import CameraCalib, PairSample
 from emiff_core.geometry.boxes import boxes_from_dair_corners
@@ -43,8 +47,9 @@ def load_pairs(root: Path | str, split: str = "all", split_file: Path | str | No
 
     split: "all" (no split file needed) or a key of `cooperative_split` (train/val/test/test_A), selected by
       vehicle id; the split file is `split_file`, else ROOT/cooperative-split-data.json, else the bundled copy.
-    async_k: VIC-Async-k (spec §8): infra frame i -> i-k; a pair is dropped when i-k is before its batch
-      start or missing from the infra data_info (dropped pairs are counted in the log).
+    async_k: VIC-Async-k (spec §8): infra frame i -> i-k; a pair is dropped when i-k is before the start of
+      the batch range holding i or missing from the infra data_info (dropped pairs are counted in the log).
+    A vehicle frame listed in several cooperative pairs keeps its first pair (one warning with the count).
     limit: keep the first `limit` pairs after the split and async filters.
     Raises DatasetError (one line: file, field, expected, got) on any missing or malformed input.
     """
@@ -55,7 +60,7 @@ def load_pairs(root: Path | str, split: str = "all", split_file: Path | str | No
     reader = _Reader(Path(root).absolute())
     wanted = None if split == "all" else cooperative_split_ids(resolve_split_file(root, split_file), split)
     coop_path = reader.coop_info_path
-    plans, dropped = [], 0
+    plans, dropped, seen, repeated = [], 0, set(), 0
     for n, entry in enumerate(reader.coop_entries()):
         if limit is not None and len(plans) >= limit:
             break
@@ -63,6 +68,10 @@ def load_pairs(root: Path | str, split: str = "all", split_file: Path | str | No
         vid = frame_id(field(entry, "vehicle_image_path", coop_path, where), coop_path, where + "vehicle_image_path")
         if wanted is not None and vid not in wanted:
             continue
+        if vid in seen:      # results and GT are keyed by vehicle frame: one pair per vehicle frame
+            repeated += 1
+            continue
+        seen.add(vid)
         iid = frame_id(field(entry, "infrastructure_image_path", coop_path, where), coop_path,
                        where + "infrastructure_image_path")
         used = reader.async_infra_id(iid, async_k, where + "infrastructure_image_path")
@@ -70,6 +79,9 @@ def load_pairs(root: Path | str, split: str = "all", split_file: Path | str | No
             dropped += 1
             continue
         plans.append((where, entry, vid, iid, used))
+    if repeated:
+        _log.warning("%s: %d cooperative pairs repeat a vehicle frame of an earlier pair; kept the first pair "
+                     "of each vehicle frame (data_info order)", coop_path, repeated)
     if dropped:
         _log.info("VIC-Async-%d: dropped %d pairs (earlier infra frame before its batch start or missing)",
                   async_k, dropped)
@@ -134,11 +146,14 @@ class _Reader:
         return prev_id if prev_id in self.side_index(INFRA) else None
 
     def _batch_start(self, entry: dict, where: str, i: int) -> int:
-        """Flat `batch_start_id` (what the toolkit reads) or the `valid_batch_splits` range holding i."""
+        """Start of the `valid_batch_splits` range holding i where the entry has that key, else the flat
+        `batch_start_id` (what the toolkit reads). Released entries carry both and they disagree: the flat
+        range is wider and names ids that do not exist, the valid range is the run of consecutive frames
+        that i belongs to, so it wins (docs/dataset.md)."""
         info = self._side_info[INFRA]
-        if "batch_start_id" in entry:
-            return int(number(entry["batch_start_id"], info, where + "batch_start_id"))
-        ranges = field(entry, "valid_batch_splits", info, where)   # blamed if neither key exists
+        if "valid_batch_splits" not in entry:
+            return int(number(field(entry, "batch_start_id", info, where), info, where + "batch_start_id"))
+        ranges = entry["valid_batch_splits"]
         if not isinstance(ranges, list):
             raise DatasetError(info, where + "valid_batch_splits", "a list of {batch_start_id, batch_end_id}",
                                describe(ranges))
@@ -159,19 +174,23 @@ class _Reader:
             self._memo[key] = build()
         return self._memo[key]
 
-    def _rigid_file(self, side: str, entry: dict, where: str, key: str) -> np.ndarray:
-        """(4,4) of a {rotation, translation} file; lidar_to_novatel nests them under `transform` (§2)."""
+    def _calib_file(self, side: str, entry: dict, where: str, key: str) -> np.ndarray:
+        """(4,4) of a {rotation, translation} file as released; lidar_to_novatel nests them under `transform`
+        beside `header`, `frame` and `child_frame_id`, which are not read."""
         path, origin = self.side_file(side, entry, where, key)
 
         def build() -> np.ndarray:
             obj = read_json_dict(path, origin)
             if key == "calib_lidar_to_novatel_path" and "transform" in obj:
-                return rigid(obj["transform"], path, "transform.")
-            return rigid(obj, path)
-        return self._cached("rigid", path, build)
+                return affine(obj["transform"], path, "transform.")
+            return affine(obj, path)
+        return self._cached("affine", path, build)
 
     def _intrinsics(self, side: str, entry: dict, where: str) -> tuple[np.ndarray, np.ndarray, tuple | None]:
-        """(K (3,3), D (5,), (width, height) if the file states them else None)."""
+        """(K (3,3), D (5,), (width, height) if the file states them else None).
+
+        The released infrastructure file is a whole ROS CameraInfo dump (`P`, `R`, `roi`, `header`, ...):
+        only `cam_K`, `cam_D` and the size are read; its `P` differs from `cam_K` and is not used."""
         path, origin = self.side_file(side, entry, where, "calib_camera_intrinsic_path")
 
         def build():
@@ -204,9 +223,9 @@ class _Reader:
     def vehicle(self, vid: str, origin_field: str):
         """(camera, T_world_vehicle_lidar (4,4), image path, image stamp us) of vehicle frame `vid`."""
         where, e = self.side_entry(VEHICLE, vid, origin_field)
-        T_world_novatel = self._rigid_file(VEHICLE, e, where, "calib_novatel_to_world_path")
-        T_novatel_lidar = self._rigid_file(VEHICLE, e, where, "calib_lidar_to_novatel_path")
-        T_cam_lidar = self._rigid_file(VEHICLE, e, where, "calib_lidar_to_camera_path")
+        T_world_novatel = self._calib_file(VEHICLE, e, where, "calib_novatel_to_world_path")
+        T_novatel_lidar = self._calib_file(VEHICLE, e, where, "calib_lidar_to_novatel_path")
+        T_cam_lidar = self._calib_file(VEHICLE, e, where, "calib_lidar_to_camera_path")
         T_world_lidar = T_world_novatel @ T_novatel_lidar
         cam, image = self._camera(VEHICLE, e, where, T_world_lidar @ inv_T(T_cam_lidar))
         return cam, T_world_lidar, image, self._stamp(VEHICLE, e, where)
@@ -214,13 +233,13 @@ class _Reader:
     def infra(self, iid: str, origin_field: str, pair_offset: Callable[[], tuple[float, float]]):
         """(camera, (delta_x, delta_y) applied, image path, image stamp us) of infra frame `iid`."""
         where, e = self.side_entry(INFRA, iid, origin_field)
-        T_cam_vlidar = self._rigid_file(INFRA, e, where, "calib_virtuallidar_to_camera_path")
+        T_cam_vlidar = self._calib_file(INFRA, e, where, "calib_virtuallidar_to_camera_path")
         path, origin = self.side_file(INFRA, e, where, "calib_virtuallidar_to_world_path")
 
         def build():
             obj = read_json_dict(path, origin)
             delta = _offset(obj["relative_error"], path, "relative_error") if "relative_error" in obj else None
-            return rigid(obj, path), delta
+            return affine(obj, path), delta
         T_world_vlidar, delta = self._cached("v2w", path, build)
         if delta is None:    # no relative_error in this release: the pair's system_error_offset (§3)
             delta = pair_offset()

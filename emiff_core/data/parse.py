@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from emiff_core.data.errors import DatasetError
-from emiff_core.geometry.transforms import make_T, nearest_rotation
+from emiff_core.geometry.transforms import make_T
 
-# A calibration rotation stored with 4 digits is off by ~1e-4; anything worse is not a rotation.
-_MAX_ROTATION_DEVIATION = 0.05
+# |det| below this is a singular (unusable) calibration matrix; released ones have det 0.81 .. 1.
+_MIN_DET = 1e-6
 
 
 def describe(value: object) -> str:
@@ -182,24 +182,27 @@ def vector3(value: object, path: Path, name: str) -> np.ndarray:
     raise DatasetError(path, name, "a 3x1 or 3 list of numbers", describe(value))
 
 
-def rotation(value: object, path: Path, name: str) -> np.ndarray:
-    """(3,3) proper rotation. Released rotations carry few digits, so they are orthonormalised here with
-    nearest_rotation (SVD), as ARCHITECTURE.md §3 asks; matrices far from a rotation are rejected."""
-    R = matrix(value, 3, 3, path, name)
-    nearest = nearest_rotation(R)
-    # a reflection (det < 0) is >= 1 away from every rotation, so this one test rejects it too
-    deviation = float(np.abs(R - nearest).max())
-    if deviation > _MAX_ROTATION_DEVIATION:
-        raise DatasetError(path, name, f"a rotation matrix (within {_MAX_ROTATION_DEVIATION} of one)",
-                           f"one {deviation:.3g} away, det {np.linalg.det(R):.3g}")
-    return nearest
+def linear_map(value: object, path: Path, name: str) -> np.ndarray:
+    """(3,3) "rotation" of a calibration file exactly as released (float64, not orthonormalised).
+
+    Released matrices need not be rotations (the infrastructure virtuallidar_to_camera has det ~0.81,
+    docs/dataset.md), so only what makes a map unusable is refused: a singular matrix or a reflection
+    (det <= 0). Non-finite values are refused by matrix().
+    """
+    A = matrix(value, 3, 3, path, name)
+    det = float(np.linalg.det(A))
+    if not det > _MIN_DET:
+        what = "singular" if abs(det) <= _MIN_DET else "a reflection"
+        raise DatasetError(path, name, "an invertible 3x3 map with det > 0 (used as released)",
+                           f"det {det:.3g} ({what})")
+    return A
 
 
-def rigid(obj: object, path: Path, prefix: str = "") -> np.ndarray:
-    """(4,4) map p' = R p + t from {"rotation": 3x3, "translation": 3x1}; R orthonormalised (rotation())."""
-    R = rotation(field(obj, "rotation", path, prefix), path, prefix + "rotation")
+def affine(obj: object, path: Path, prefix: str = "") -> np.ndarray:
+    """(4,4) map p' = A p + t from {"rotation": 3x3, "translation": 3x1}, A exactly as released."""
+    A = linear_map(field(obj, "rotation", path, prefix), path, prefix + "rotation")
     t = vector3(field(obj, "translation", path, prefix), path, prefix + "translation")
-    return make_T(R, t)
+    return make_T(A, t)
 
 
 def stamp_us(value: object, path: Path, name: str) -> int:

@@ -1,4 +1,8 @@
-"""Rigid 4x4 transforms, float64 end to end (world translations are in the thousands of metres).
+"""4x4 affine transforms, float64 end to end (world translations are in the thousands of metres).
+
+Calibration is used exactly as released (docs/dataset.md): the 3x3 part of a map is a rotation only in
+most files (the released infrastructure `virtuallidar_to_camera` is not one), so every inverse here is a
+true inverse, never a transpose.
 
 Naming: `T_a_b` maps points from frame b into frame a (p_a = T_a_b @ p_b), so
 T_world_vehicle_lidar is the pose of the vehicle LiDAR in the world, and
@@ -18,11 +22,12 @@ def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def inv_T(T: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid (4,4) map (rotation part assumed orthonormal)."""
-    R, t = T[:3, :3], T[:3, 3]
+    """Inverse of an affine (4,4) map p' = A p + t: (A^-1, -A^-1 t). A need not be a rotation."""
+    T = np.asarray(T, dtype=np.float64)
+    A_inv = np.linalg.inv(T[:3, :3])
     out = np.eye(4, dtype=np.float64)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
+    out[:3, :3] = A_inv
+    out[:3, 3] = -A_inv @ T[:3, 3]
     return out
 
 
@@ -35,8 +40,7 @@ def transform_points(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
 def nearest_rotation(R: np.ndarray) -> np.ndarray:
     """Closest proper rotation to R in the Frobenius norm (SVD).
 
-    Some DAIR-V2X releases store calibration rotations with few digits, so they are not exactly
-    orthonormal (ARCHITECTURE.md §3); quaternions and inverses need a true rotation.
+    Used only where a true rotation is needed (a quaternion); never to "repair" a calibration matrix.
     """
     U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])

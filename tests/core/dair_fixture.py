@@ -11,7 +11,22 @@ Infra 000204 (relative_error "" / "", in batch 200-210) exists only as the VIC-A
 infra 000099 (batch 90-99) only so that VIC-Async must drop 000100 -> 000099 for the batch start, not for absence.
 Format variants spread over the files: numbers as strings, [[x],[y],[z]] and [x,y,z] translations,
 lidar_to_novatel nested under `transform` or not, width/height in some intrinsic files, mixed-case types.
-Rotations are written with 4 digits, so they are not exactly orthonormal (the reader must fix that).
+
+Every fact measured on the released DAIR-V2X-C files (docs/dataset.md) has its variant here:
+  - calibration as released: rotations written with 4 digits (not exactly orthonormal, used as they are),
+    and infra 000100 and 000205 have a NON-RIGID virtuallidar_to_camera (M·R with det 0.81, |A·Aᵀ - I| 0.25,
+    NON_RIGID below), of the kind the released infrastructure camera has;
+  - infra 0002xx entries carry both the flat batch_start_id/batch_end_id ("000000"-"000300", wider and
+    naming ids that do not exist) and valid_batch_splits; vehicle entries carry flat ids that are infra ids;
+  - system_error_offset with int 0 and float deltas; relative_error with "" deltas (000204);
+  - label_world: lower-case, upper-case and mixed-case types, objects without `rotation` and with string
+    states/alpha (infra-derived), no per-object system_error_offset on some, a 2D-only car (int 0 dims);
+  - single-side labels with string states/alpha including "3" and string 3d_location (infra label/camera),
+    and 2D-only objects (vehicle label/camera); the reader does not read them, but they are there;
+  - infra intrinsic files of 0002xx are a whole ROS CameraInfo dump (P != cam_K, R, roi, header, ...);
+  - lidar_to_novatel with `header`, `frame` "ENU" and `child_frame_id` beside `transform`;
+  - vehicle 000010 appears in a second cooperative pair (with infra 000101) after the three above: the
+    reader keeps the first pair of each vehicle frame (DUPLICATE_PAIR).
 Point clouds are named in data_info but not written (the camera reader never opens them).
 
 The returned Truth holds the values as written, so tests can rebuild every pose by hand.
@@ -28,7 +43,11 @@ import numpy as np
 from emiff_core.geometry.boxes import corners_dair
 from emiff_core.geometry.transforms import rotation_zyx
 
-PAIRS = [("000012", "000205"), ("000010", "000100"), ("000011", "000101")]   # coop data_info order
+PAIRS = [("000012", "000205"), ("000010", "000100"), ("000011", "000101")]   # coop data_info order, as read
+DUPLICATE_PAIR = ("000010", "000101")     # a 4th coop entry: vehicle 000010 again (dropped, one warning)
+NON_RIGID = ("000100", "000205")          # infra frames whose virtuallidar_to_camera is not a rotation
+# M·R is the released kind of non-rigid camera: K_released·M·R = K_true·R projects like the true camera
+NON_RIGID_M = np.array([[0.9, 0.0, 0.25], [0.0, 0.9, 0.1], [0.0, 0.0, 1.0]])    # det 0.81
 ASYNC_ONLY_INFRA = ("000099", "000204")
 VEHICLE_SIZE = (64, 48)   # (width, height) of the vehicle JPEGs
 INFRA_SIZE = (80, 40)
@@ -58,7 +77,7 @@ _LIDAR_TO_OPTICAL = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0
 
 
 def _r4(R: np.ndarray) -> np.ndarray:
-    return np.round(R, 4)    # few digits, as in some releases (ARCHITECTURE.md §3)
+    return np.round(R, 4)    # few digits: not exactly orthonormal, used as written
 
 
 def _as_strings(a: np.ndarray) -> list:
@@ -106,7 +125,9 @@ def _write_vehicle(root: Path, truth: Truth, n: int, vid: str) -> dict:
     _write_json(side / f"calib/novatel_to_world/{vid}.json", _rigid_json(R_nw, t_nw, n == 0, True))
     l2n = _rigid_json(R_ln, t_ln, False, n != 1)
     # released form nests under `transform` (spec §2); vehicle 000011 uses the top-level variant
-    _write_json(side / f"calib/lidar_to_novatel/{vid}.json", l2n if n == 1 else {"transform": l2n, "note": "x"})
+    released = {"header": {"stamp": {"secs": 0, "nsecs": 0}, "seq": 0, "frame_id": ""}, "transform": l2n,
+                "frame": "ENU", "child_frame_id": "velodyne"}
+    _write_json(side / f"calib/lidar_to_novatel/{vid}.json", l2n if n == 1 else released)
     _write_json(side / f"calib/lidar_to_camera/{vid}.json", _rigid_json(R_lc, t_lc, n == 0, n != 1))
     _write_json(side / f"calib/camera_intrinsic/{vid}.json",
                 {"cam_K": K.reshape(-1).tolist(), "cam_D": [-0.48, 0.50, -0.001, 0.0003, 0.0]})
@@ -120,14 +141,14 @@ def _write_vehicle(root: Path, truth: Truth, n: int, vid: str) -> dict:
             "calib_lidar_to_novatel_path": f"calib/lidar_to_novatel/{vid}.json",
             "calib_novatel_to_world_path": f"calib/novatel_to_world/{vid}.json",
             "label_camera_std_path": f"label/camera/{vid}.json", "label_lidar_std_path": f"label/lidar/{vid}.json",
-            "batch_id": "0", "intersection_loc": "", "batch_start_id": "10", "batch_end_id": "12"}
+            "batch_id": "0", "intersection_loc": "", "batch_start_id": "000100", "batch_end_id": "000205"}
 
 
 # infra id -> (relative_error as written or None, delta the reader must apply, stamp µs)
 _INFRA = {
     "000099": ({"delta_x": 0.1, "delta_y": 0.1}, (0.1, 0.1), 1626247179500000),
     "000100": ({"delta_x": "0.5", "delta_y": ""}, (0.5, 0.0), 1626247179600000),
-    "000101": (None, (-0.3, 0.2), 1626247179700000),
+    "000101": (None, (0.0, 0.6600000000000001), 1626247179700000),
     "000204": ({"delta_x": "", "delta_y": ""}, (0.0, 0.0), 1626247189600000),
     "000205": ({"delta_x": 1.25, "delta_y": -0.75}, (1.25, -0.75), 1626247189699960),
 }
@@ -141,6 +162,8 @@ def _write_infra(root: Path, truth: Truth, n: int, iid: str) -> dict:
     # camera on a pole, pitched down about 0.3 rad, looking along the virtual LiDAR's +x
     R_vc = _r4(_LIDAR_TO_OPTICAL @ rotation_zyx(0.05 * n, 0.3, 0.0).T)
     t_vc = np.array([-0.2, 1.5, 0.4])
+    if iid in NON_RIGID:        # the released kind: not a rotation, still the map the labels project with
+        R_vc, t_vc = NON_RIGID_M @ R_vc, NON_RIGID_M @ t_vc
     K = _K(2100.0 + 10 * n, 2300.0, 960.0, 540.0)
     truth.virtuallidar_to_world[iid], truth.virtuallidar_to_camera[iid] = (R_vw, t_vw), (R_vc, t_vc)
     truth.K_i[iid], truth.delta[iid], truth.infra_stamp_us[iid] = K, delta, stamp
@@ -151,9 +174,10 @@ def _write_infra(root: Path, truth: Truth, n: int, iid: str) -> dict:
     _write_json(side / f"calib/virtuallidar_to_camera/{iid}.json", _rigid_json(R_vc, t_vc, n == 1, n != 2))
     intrinsic = {"cam_K": [str(v) for v in K.reshape(-1)] if n == 0 else K.reshape(-1).tolist(),
                  "cam_D": ["0", "0", "0", "0", "0"]}
-    if iid.startswith("0002"):      # some intrinsic files state the size (variant); others need the JPEG header
-        intrinsic.update(width=INFRA_SIZE[0], height=INFRA_SIZE[1])
+    if iid.startswith("0002"):      # a whole ROS CameraInfo dump with the size; others need the JPEG header
+        intrinsic = _camera_info_dump(K, intrinsic["cam_D"])
     _write_json(side / f"calib/camera_intrinsic/{iid}.json", intrinsic)
+    _write_json(side / f"label/camera/{iid}.json", [_infra_single_label()])
     _write_jpeg(side / f"image/{iid}.jpg", INFRA_SIZE, int(iid))
     entry = {"image_path": f"image/{iid}.jpg", "image_timestamp": str(stamp),
              "pointcloud_path": f"velodyne/{iid}.pcd", "pointcloud_timestamp": str(stamp + 20_000),
@@ -166,27 +190,60 @@ def _write_infra(root: Path, truth: Truth, n: int, iid: str) -> dict:
         entry.update(batch_id="5", batch_start_id="90", batch_end_id="99")
     elif iid.startswith("0001"):
         entry.update(batch_id="0", batch_start_id="100", batch_end_id="101")
-    else:   # the 3p variant: a list of ranges in place of flat ids (spec §1)
-        entry.update(batch_id="1", valid_batch_splits=[{"batch_start_id": "0", "batch_end_id": "50"},
+    else:   # both forms, as released: a wide flat range and the valid ranges (the valid ones hold)
+        entry.update(batch_id="1", batch_start_id="000000", batch_end_id="000300", valid_batch_splits=[{"batch_start_id": "0", "batch_end_id": "50"},
                                                        {"batch_start_id": "200", "batch_end_id": "210"}])
     return entry
 
 
-def _label_item(kind: str, corners: np.ndarray, dims: tuple, strings: bool) -> dict:
+def _camera_info_dump(K: np.ndarray, D: list) -> dict:
+    """The released infrastructure intrinsic file: a ROS CameraInfo as JSON; P is not cam_K."""
+    P = np.hstack([K * [[0.97], [0.97], [1.0]], np.zeros((3, 1))])
+    return {"header": {"seq": 0, "stamp": {"secs": 1626247179, "nsecs": 0}, "frame_id": "camera"},
+            "height": INFRA_SIZE[1], "width": INFRA_SIZE[0], "distortion_model": "plumb_bob",
+            "cam_D": [float(v) for v in D], "cam_K": K.reshape(-1).tolist(),
+            "R": np.eye(3).reshape(-1).tolist(), "P": P.reshape(-1).tolist(), "binning_x": 0, "binning_y": 0,
+            "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
+            "serial_number": "172_18_8_107"}
+
+
+def _infra_single_label() -> dict:
+    """An infra label/camera object as released: string states/alpha (state "3") and string 3d_location."""
+    return {"type": "Car", "truncated_state": "0", "occluded_state": "3", "alpha": "-1.36",
+            "2d_box": {"xmin": 10.5, "ymin": 5.0, "xmax": 30.0, "ymax": 20.0},
+            "3d_dimensions": {"h": 1.57, "w": 1.82, "l": 4.25},
+            "3d_location": {"x": "27.08", "y": "4.71", "z": "-0.92"}, "rotation": -0.034}
+
+
+def _label_item(kind: str, corners: np.ndarray, dims: tuple, strings: bool, infra_derived: bool = False) -> dict:
+    """A label_world object. infra_derived: string states/alpha and no `rotation` (as released)."""
     l, w, h = dims
     num = (lambda v: repr(float(v))) if strings else float
-    return {"type": kind, "world_8_points": [[num(v) for v in c] for c in corners],
+    item = {"type": kind, "world_8_points": [[num(v) for v in c] for c in corners],
             "3d_dimensions": {"h": num(h), "w": num(w), "l": num(l)},
-            "3d_location": {"x": "0", "y": "0", "z": "0"}, "rotation": "0", "system_error_offset": ""}
+            "3d_location": {k: float(v) for k, v in zip("xyz", np.mean(corners, axis=0))}}
+    if infra_derived:
+        item.update(truncated_state="1", occluded_state="3", alpha="0.25")
+    else:
+        item.update(truncated_state=0, occluded_state=1, alpha=0.25, rotation=0.0, system_error_offset="")
+    return item
+
+
+def _two_d_only(kind: str) -> dict:
+    """A 2D-only object: 3d_dimensions int 0 (skipped by the reader, as by the toolkit)."""
+    return {"type": kind, "truncated_state": 0, "occluded_state": 0, "alpha": 0.0,
+            "2d_box": {"xmin": 1.0, "ymin": 2.0, "xmax": 9.0, "ymax": 8.0},
+            "3d_dimensions": {"h": 0, "w": 0, "l": 0}, "3d_location": {"x": 0, "y": 0, "z": 0},
+            "world_8_points": [[0, 0, 0]] * 8, "rotation": 0}
 
 
 def _write_labels(root: Path, truth: Truth, vid: str) -> None:
     """Boxes chosen in vehicle_lidar, mapped to world with the hand-built pose, written as world_8_points."""
     R_nw, t_nw = truth.novatel_to_world[vid]
     R_ln, t_ln = truth.lidar_to_novatel[vid]
-    T = _T(orthonormal(R_nw), t_nw) @ _T(orthonormal(R_ln), t_ln)   # the pose the reader must rebuild
+    T = _T(R_nw, t_nw) @ _T(R_ln, t_ln)   # the pose the reader must rebuild: the matrices as written
     to_world = lambda c: c @ T[:3, :3].T + T[:3, 3]   # noqa: E731
-    specs = {"000010": [("Car", (20.0, 3.0, -0.9, 4.25, 1.82, 1.57, 0.3), True, False),
+    specs = {"000010": [("car", (20.0, 3.0, -0.9, 4.25, 1.82, 1.57, 0.3), True, False),
                         ("van", (35.0, -6.0, -0.7, 5.1, 2.0, 2.1, -2.5), True, False),
                         ("Pedestrian", (12.0, 2.0, -1.0, 0.6, 0.6, 1.7, 0.0), False, False),
                         ("TRUCK", (40.0, 8.0, -0.5, 8.0, 2.5, 0.0, 1.0), False, False)],
@@ -194,23 +251,20 @@ def _write_labels(root: Path, truth: Truth, vid: str) -> None:
                         ("Cyclist", (8.0, -3.0, -1.0, 1.8, 0.6, 1.6, 0.5), False, True)],
              "000012": []}[vid]
     items, kept, kept_corners = [], [], []
-    for kind, box, keep, strings in specs:
+    for n, (kind, box, keep, strings) in enumerate(specs):
         b = np.array(box)
         corners = to_world(corners_dair(b[None])[0])           # (8, 3) world
-        items.append(_label_item(kind, corners, tuple(b[3:6]), strings))
+        items.append(_label_item(kind, corners, tuple(b[3:6]), strings, infra_derived=n == 1))
         if keep:
             kept.append(b)
             kept_corners.append(np.array(items[-1]["world_8_points"], dtype=float))
     truth.boxes[vid] = np.array(kept).reshape(-1, 7)
     truth.types[vid] = tuple(kind for kind, _, keep, _ in specs if keep)
     truth.corners_world[vid] = np.array(kept_corners).reshape(-1, 8, 3)
+    if vid == "000010":
+        items.insert(1, _two_d_only("Car"))
     _write_json(root / f"cooperative/label_world/{vid}.json", items)
-
-
-def orthonormal(R: np.ndarray) -> np.ndarray:
-    """Nearest rotation by SVD (written here again, not imported, so the tests check the reader's)."""
-    U, _, Vt = np.linalg.svd(R)
-    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    _write_json(root / f"vehicle-side/label/camera/{vid}.json", [_two_d_only("Car"), _two_d_only("Trafficcone")])
 
 
 def _T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -230,10 +284,11 @@ def write_dair_fixture(root: Path, with_split_file: bool = True) -> Truth:
     _write_json(root / "vehicle-side/data_info.json", v_entries)
     _write_json(root / "infrastructure-side/data_info.json", i_entries[::-1])   # order must not matter
     offsets = {"000205": "", "000100": {"delta_x": 9.0, "delta_y": 9.0},   # unused: relative_error wins
-               "000101": {"delta_x": -0.3, "delta_y": "0.2"}}
+               "000101": {"delta_x": 0, "delta_y": 0.6600000000000001}}     # int 0 and a float, as released
     coop = []
-    for vid, iid in PAIRS:
-        _write_labels(root, truth, vid)
+    for vid, iid in PAIRS + [DUPLICATE_PAIR]:
+        if (vid, iid) != DUPLICATE_PAIR:       # the duplicate shares the vehicle frame's label file
+            _write_labels(root, truth, vid)
         coop.append({"vehicle_image_path": f"vehicle-side/image/{vid}.jpg",
                      "vehicle_pointcloud_path": f"vehicle-side/velodyne/{vid}.pcd",
                      "infrastructure_image_path": f"infrastructure-side/image/{iid}.jpg",

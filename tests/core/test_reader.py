@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import pickle
+import re
 import shutil
 from pathlib import Path
 
@@ -11,7 +13,8 @@ import numpy as np
 import pytest
 
 from emiff_core.data import BUNDLED_SPLIT_FILE, DatasetError, jpeg_size, load_pairs
-from tests.core.dair_fixture import (INFRA_SIZE, PAIRS, VEHICLE_SIZE, orthonormal, write_dair_fixture)
+from tests.core.dair_fixture import (DUPLICATE_PAIR, INFRA_SIZE, NON_RIGID, PAIRS, VEHICLE_SIZE,
+                                     write_dair_fixture)
 
 
 @pytest.fixture(scope="module")
@@ -21,8 +24,9 @@ def fixture_dir(tmp_path_factory):
 
 
 def _T(R, t) -> np.ndarray:
+    """The matrices exactly as written (no orthonormalisation: calibration is used as released)."""
     T = np.eye(4)
-    T[:3, :3], T[:3, 3] = orthonormal(np.asarray(R)), t
+    T[:3, :3], T[:3, 3] = np.asarray(R), t
     return T
 
 
@@ -70,7 +74,13 @@ def test_poses_equal_the_hand_chain(fixture_dir):
         np.testing.assert_allclose(p.E_i, E_i, atol=1e-8)
         for T in (p.T_world_vehicle_lidar, p.vehicle_cam.T_world_cam, p.infra_cam.T_world_cam):
             assert T.dtype == np.float64
-            np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)   # orthonormalised
+        # kept as written: the 4-digit rotations are not orthonormal, the non-rigid camera stays non-rigid
+        A = p.E_i[:3, :3]
+        det, dev = np.linalg.det(A), np.abs(A @ A.T - np.eye(3)).max()
+        if p.infra_id in NON_RIGID:
+            assert det == pytest.approx(0.81, abs=1e-3) and dev > 0.2
+        else:
+            assert det == pytest.approx(1.0, abs=1e-3) and 0 < dev < 1e-3
 
 
 def test_a_point_projected_with_P_i_follows_the_hand_chain(fixture_dir):
@@ -79,12 +89,12 @@ def test_a_point_projected_with_P_i_follows_the_hand_chain(fixture_dir):
     for p in load_pairs(root):
         T_vw, _, T_iw, _ = _hand_poses(truth, p.vehicle_id, p.infra_id)
         R_ic, t_ic = truth.virtuallidar_to_camera[p.infra_id]
-        Rt = np.hstack([orthonormal(np.asarray(R_ic)), np.asarray(t_ic)[:, None]])       # (3, 4)
+        Rt = np.hstack([np.asarray(R_ic), np.asarray(t_ic)[:, None]])                    # (3, 4) as written
         hand = truth.K_i[p.infra_id] @ Rt @ np.linalg.inv(T_iw) @ T_vw @ X      # (3, N)
         got = p.P_i @ X
         np.testing.assert_allclose(got[:2] / got[2], hand[:2] / hand[2], atol=1e-6)   # pixels
         R_lc, t_lc = truth.lidar_to_camera[p.vehicle_id]
-        hand_v = truth.K_v[p.vehicle_id] @ np.hstack([orthonormal(np.asarray(R_lc)), np.asarray(t_lc)[:, None]]) @ X
+        hand_v = truth.K_v[p.vehicle_id] @ np.hstack([np.asarray(R_lc), np.asarray(t_lc)[:, None]]) @ X
         got_v = p.P_v @ X
         np.testing.assert_allclose(got_v[:2] / got_v[2], hand_v[:2] / hand_v[2], atol=1e-6)
         assert p.P_i.shape == p.P_v.shape == (3, 4)
@@ -94,8 +104,8 @@ def test_system_error_offset_source(fixture_dir):
     root, _ = fixture_dir
     offsets = {p.infra_id: p.system_error_offset for p in load_pairs(root)}
     # 000205: relative_error (1.25, -0.75) with the pair's offset ""; 000100: relative_error ("0.5", "")
-    # wins over the pair's (9, 9); 000101: no relative_error -> the pair's system_error_offset (-0.3, "0.2")
-    assert offsets == {"000205": (1.25, -0.75), "000100": (0.5, 0.0), "000101": (-0.3, 0.2)}
+    # wins over the pair's (9, 9); 000101: no relative_error -> the pair's system_error_offset, int 0 and a float
+    assert offsets == {"000205": (1.25, -0.75), "000100": (0.5, 0.0), "000101": (0.0, 0.6600000000000001)}
 
 
 def test_ground_truth_superclass_and_round_trip(fixture_dir):
@@ -152,7 +162,8 @@ def test_vic_async_k(fixture_dir):
         np.testing.assert_array_equal(p.gt_boxes, {q.vehicle_id: q for q in load_pairs(root)}[p.vehicle_id].gt_boxes)
     # k=2: 000203 is not in the infra data_info (dropped); 000098 and 000099 are before batch start 100
     assert load_pairs(root, async_k=2) == []
-    # k=105: 000205 -> 000100 exists, but 000205's range is 200-210 (not 0-50), so the pair is dropped
+    # k=105: 000205 -> 000100 exists and is inside 000205's flat range 000000-000300, but the valid range
+    # holding 000205 is 200-210 (not 0-50): valid_batch_splits wins over the flat ids, so the pair is dropped
     assert load_pairs(root, async_k=105) == []
 
 
@@ -218,14 +229,41 @@ def test_broken_copies_fail_with_one_line_naming_file_and_field(fixture_dir, tmp
     assert _tree_digest(src) == before_src
 
 
-def test_non_rotation_is_rejected(fixture_dir, tmp_path):
+_UNUSABLE = {   # rotation as written -> what the one-line error says
+    "singular": ([[1, 0, 0], [0, 1, 0], [1, 0, 0]], r"det 0 \(singular\)"),
+    "reflection": ([[-1, 0, 0], [0, 1, 0], [0, 0, 1]], r"det -1 \(a reflection\)"),
+    "NaN": ([[1, 0, 0], [0, "nan", 0], [0, 0, 1]], r"rotation\[1\]\[1\]: expected a finite number"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(_UNUSABLE))
+def test_unusable_calibration_is_one_line_naming_file_and_field(fixture_dir, tmp_path, name):
     src, _ = fixture_dir
     broken = tmp_path / "broken"
     shutil.copytree(src, broken)
     path = broken / "infrastructure-side/calib/virtuallidar_to_camera/000205.json"
-    _set(path, lambda o: o.__setitem__("rotation", [[2, 0, 0], [0, 1, 0], [0, 0, 1]]))
-    with pytest.raises(DatasetError, match=r"000205\.json: rotation: expected a rotation matrix"):
+    rotation, said = _UNUSABLE[name]
+    _set(path, lambda o: o.__setitem__("rotation", rotation))
+    with pytest.raises(DatasetError) as info:
         load_pairs(broken)
+    msg = str(info.value)
+    assert "\n" not in msg and msg.startswith(f"{path.absolute()}: rotation"), msg
+    assert re.search(said, msg), msg
+
+
+def test_non_rigid_calibration_is_used_as_released(fixture_dir, tmp_path):
+    """A map far from any rotation (det 2) is read, not rejected, and used exactly as written."""
+    src, truth = fixture_dir
+    copy = tmp_path / "copy"
+    shutil.copytree(src, copy)
+    path = copy / "infrastructure-side/calib/virtuallidar_to_camera/000205.json"
+    A = np.array([[2.0, 0.1, 0.0], [0.0, 1.0, 0.3], [0.0, 0.0, 1.0]])
+    _set(path, lambda o: o.__setitem__("rotation", A.tolist()))
+    p = {q.infra_id: q for q in load_pairs(copy)}["000205"]
+    _, _, T_iw, _ = _hand_poses(truth, p.vehicle_id, p.infra_id)
+    T_cam_vlidar = np.linalg.inv(p.infra_cam.T_world_cam) @ T_iw
+    np.testing.assert_allclose(T_cam_vlidar[:3, :3], A, atol=1e-9)
+    np.testing.assert_allclose(T_cam_vlidar[:3, 3], truth.virtuallidar_to_camera["000205"][1], atol=1e-9)
 
 
 def test_jpeg_size_reads_the_frame_header(tmp_path):

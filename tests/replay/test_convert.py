@@ -44,12 +44,36 @@ def stamp_ns(header) -> int:
     return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
 
 
-def check_pose(msg, T: np.ndarray) -> None:
+def pose_T(msg) -> np.ndarray:
+    """PoseStamped -> (4, 4) rigid T_world<-child, decoded here (not with the project's helpers)."""
     p, q = msg.pose.position, msg.pose.orientation
     assert msg.header.frame_id == "world"
-    np.testing.assert_array_equal([p.x, p.y, p.z], T[:3, 3])          # float64 end to end
-    np.testing.assert_allclose(quaternion_to_rotation([q.x, q.y, q.z, q.w]), T[:3, :3], atol=1e-12)
     assert math.isclose(q.x ** 2 + q.y ** 2 + q.z ** 2 + q.w ** 2, 1.0, abs_tol=1e-12)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = quaternion_to_rotation([q.x, q.y, q.z, q.w]), [p.x, p.y, p.z]
+    return T
+
+
+def check_pose(msg, T: np.ndarray) -> None:
+    """A rigid pose (the vehicle LiDAR): translation bit-exact, rotation the nearest one."""
+    got = pose_T(msg)
+    np.testing.assert_array_equal(got[:3, 3], T[:3, 3])          # float64 end to end
+    np.testing.assert_allclose(got[:3, :3], T[:3, :3], atol=1e-3)  # 4-digit rotations: within their rounding
+
+
+def check_camera(info, pose, cam) -> np.ndarray:
+    """CameraInfo r = S and pose = c' rebuild the affine camera: S·inv(pose) = inv(T_world_cam), to float64
+    precision for a non-rigid camera; r = I where the calibration is rigid to 1e-5 (then within that).
+    Returns S."""
+    S = np.reshape(info.r, (3, 3))
+    np.testing.assert_allclose(S, S.T, atol=1e-12)
+    assert np.linalg.eigvalsh(S).min() > 0
+    T_cam_world = np.linalg.inv(cam.T_world_cam)
+    rebuilt = S @ np.linalg.inv(pose_T(pose))[:3]
+    scale = np.abs(T_cam_world[:3]).max(axis=0)            # world columns: thousands of metres in t
+    tol = 1e-5 if np.array_equal(S, np.eye(3)) else 1e-12
+    np.testing.assert_allclose(rebuilt / scale, T_cam_world[:3] / scale, rtol=0, atol=tol)
+    return S
 
 
 def check_info(msg, cam, frame: str) -> None:
@@ -58,7 +82,6 @@ def check_info(msg, cam, frame: str) -> None:
     np.testing.assert_array_equal(msg.d, cam.D)
     assert (msg.width, msg.height, msg.distortion_model) == (cam.width, cam.height, "plumb_bob")
     np.testing.assert_array_equal(np.reshape(msg.p, (3, 4)), np.hstack([cam.K, np.zeros((3, 1))]))
-    np.testing.assert_array_equal(np.reshape(msg.r, (3, 3)), np.eye(3))
 
 
 def check_gt(msg, boxes: np.ndarray) -> None:
@@ -124,8 +147,13 @@ def test_mcap_decodes_independently_to_the_dataset(source, request, tmp_path, ca
             assert bytes(img.data) == Path(path).read_bytes()
         check_info(got[conv.VEHICLE_INFO][1], pair.vehicle_cam, "vehicle_camera")
         check_info(got[conv.INFRA_INFO][1], pair.infra_cam, "infrastructure_camera")
-        check_pose(got[conv.VEHICLE_CAM_POSE][1], pair.vehicle_cam.T_world_cam)
-        check_pose(got[conv.INFRA_CAM_POSE][1], pair.infra_cam.T_world_cam)
+        S_v = check_camera(got[conv.VEHICLE_INFO][1], got[conv.VEHICLE_CAM_POSE][1], pair.vehicle_cam)
+        S_i = check_camera(got[conv.INFRA_INFO][1], got[conv.INFRA_CAM_POSE][1], pair.infra_cam)
+        if source == "synthetic":     # rigid calibrations: r is the identity and c' is the camera itself
+            for S, cam, topic in ((S_v, pair.vehicle_cam, conv.VEHICLE_CAM_POSE),
+                                  (S_i, pair.infra_cam, conv.INFRA_CAM_POSE)):
+                np.testing.assert_array_equal(S, np.eye(3))
+                np.testing.assert_allclose(pose_T(got[topic][1]), cam.T_world_cam, rtol=0, atol=1e-6)
         check_pose(got[conv.VEHICLE_POSE][1], pair.T_world_vehicle_lidar)
         check_gt(got[conv.GT_BOXES][1], pair.gt_boxes)
 
@@ -177,3 +205,66 @@ def test_reader_errors_are_one_line_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("emiff convert:") and len(err.splitlines()) == 1 and "nowhere" in err
     assert not (tmp_path / "o.mcap").exists()
+
+
+def _raw_T(obj: dict) -> np.ndarray:
+    """(4,4) of a released {rotation, translation} as written (strings allowed), no orthonormalisation."""
+    T = np.eye(4)
+    T[:3, :3] = np.array(obj["rotation"], dtype=float)
+    T[:3, 3] = np.array(obj["translation"], dtype=float).reshape(3)
+    return T
+
+
+def _raw_delta(v2w: dict, coop_entry: dict) -> np.ndarray:
+    src = v2w.get("relative_error", coop_entry["system_error_offset"])
+    return np.zeros(2) if src == "" else np.array([float(src[k] or 0) for k in ("delta_x", "delta_y")])
+
+
+def _raw_world_to_pixels(root: Path, vid: str, iid: str, coop_entry: dict) -> dict[str, np.ndarray]:
+    """The released projections world -> pixels, P (3, 4) per camera, from the raw JSON files only."""
+    rd = lambda side, kind, fid: json.loads((root / side / "calib" / kind / f"{fid}.json").read_text())  # noqa: E731
+    v, i = "vehicle-side", "infrastructure-side"
+    l2n = rd(v, "lidar_to_novatel", vid)
+    T_world_lidar = _raw_T(rd(v, "novatel_to_world", vid)) @ _raw_T(l2n.get("transform", l2n))
+    K_v = np.array(rd(v, "camera_intrinsic", vid)["cam_K"], dtype=float).reshape(3, 3)
+    P_v = K_v @ (_raw_T(rd(v, "lidar_to_camera", vid)) @ np.linalg.inv(T_world_lidar))[:3]
+    v2w = rd(i, "virtuallidar_to_world", iid)
+    T_world_vlidar = _raw_T(v2w)
+    T_world_vlidar[:2, 3] += _raw_delta(v2w, coop_entry)
+    K_i = np.array(rd(i, "camera_intrinsic", iid)["cam_K"], dtype=float).reshape(3, 3)
+    P_i = K_i @ (_raw_T(rd(i, "virtuallidar_to_camera", iid)) @ np.linalg.inv(T_world_vlidar))[:3]
+    return {"vehicle": P_v, "infrastructure": P_i}
+
+
+def test_gt_corners_project_from_the_mcap_alone_as_with_the_released_matrices(dair, tmp_path):
+    """Pixels of every label_world corner from the MCAP's camera_info (k, r) and camera pose, decoded with
+    mcap_ros2, equal the released projection P (raw JSON matrices) within 0.5 px; a camera is non-rigid."""
+    out = tmp_path / "pairs.mcap"
+    assert conv.main([str(dair), str(out), "--no-progress"]) == 0
+    rows, _, meta = decode_all(out)
+    by_pair = defaultdict(dict)
+    for _, channel, message, msg in rows:
+        by_pair[message.sequence][channel.topic] = msg
+    coop = {e["vehicle_image_path"][-10:-4] + e["infrastructure_image_path"][-10:-4]: e
+            for e in json.loads((dair / "cooperative/data_info.json").read_text())}
+    worst, compared, dets = 0.0, 0, []
+    for k, (_, vid, iid, _) in enumerate(json.loads(meta[conv.METADATA_PAIRS]["pairs"])):
+        labels = json.loads((dair / f"cooperative/label_world/{vid}.json").read_text())
+        X = np.array([o["world_8_points"] for o in labels
+                      if all(float(o["3d_dimensions"][d]) > 0 for d in "lwh")], dtype=float).reshape(-1, 3)
+        Xh = np.hstack([X, np.ones((len(X), 1))]).T                                   # (4, N) world
+        raw = _raw_world_to_pixels(dair, vid, iid, coop[vid + iid])
+        for side, info_t, pose_t in (("vehicle", conv.VEHICLE_INFO, conv.VEHICLE_CAM_POSE),
+                                     ("infrastructure", conv.INFRA_INFO, conv.INFRA_CAM_POSE)):
+            info, pose = by_pair[k][info_t], by_pair[k][pose_t]
+            K, S = np.reshape(info.k, (3, 3)), np.reshape(info.r, (3, 3))
+            dets.append(np.linalg.det(S))
+            uvw = K @ S @ (np.linalg.inv(pose_T(pose)) @ Xh)[:3]                       # (3, N)
+            want = raw[side] @ Xh
+            front = want[2] > 0.1
+            err = np.abs(uvw[:2, front] / uvw[2, front] - want[:2, front] / want[2, front])
+            worst, compared = max(worst, float(err.max(initial=0.0))), compared + int(front.sum())
+    assert compared >= 16
+    print(f"worst {worst:.3g} px over {compared} corners")
+    assert worst < 0.5, worst
+    assert min(dets) == pytest.approx(0.81, abs=2e-3)      # the non-rigid infrastructure camera travelled as S

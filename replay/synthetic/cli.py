@@ -1,6 +1,8 @@
-"""`emiff sample OUT --pairs N --seed S [--image-size WxH] [--full-size] [--frames-per-scene F] [--workers W]`
+"""`emiff sample OUT --pairs N --seed S [--image-size WxH] [--full-size] [--frames-per-scene F] [--workers W]
+[--release-quirks]`
 
-Writes a synthetic DAIR-V2X-C-format folder (layout.py). The folder is built as OUT.partial and renamed
+Writes a synthetic DAIR-V2X-C-format folder (layout.py); with --release-quirks the files take the forms
+measured on the released files, a non-rigid infrastructure camera included (quirks.py, docs/dataset.md). The folder is built as OUT.partial and renamed
 to OUT only when complete, so a failure or Ctrl-C leaves no half data set behind. Same seed and
 options -> byte-identical JSON and JPEG files, whatever the worker count.
 """
@@ -39,17 +41,20 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--frames-per-scene", type=int, default=15, help="vehicle frames per batch at 10 Hz (default 15)")
     p.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 2),
                    help="worker processes, one scene each (default: up to 2); the output does not depend on it")
+    p.add_argument("--release-quirks", action="store_true",
+                   help="write the released files' forms: non-rigid infrastructure camera (det 0.81), CameraInfo "
+                        "dumps, both batch-key forms, a vehicle frame in two pairs, ... (docs/dataset.md)")
     return p
 
 
 def generate(out: Path, pairs: int, seed: int, size: tuple[int, int] = DEFAULT_SIZE, frames_per_scene: int = 15,
-             workers: int = 1, progress=sys.stderr) -> None:
+             workers: int = 1, progress=sys.stderr, release_quirks: bool = False) -> None:
     """Write the data set atomically: build OUT.partial, then rename it to OUT. Raises FileExistsError
     when OUT exists and is not empty; on any exception (Ctrl-C included) OUT.partial is removed."""
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise FileExistsError(f"{out} exists and is not empty; choose a new folder or remove it")
-    plan = make_plan(pairs, seed, size[0], size[1], frames_per_scene)
+    plan = make_plan(pairs, seed, size[0], size[1], frames_per_scene, release_quirks)
     partial = out.with_name(out.name + ".partial")
     if partial.exists():
         shutil.rmtree(partial)            # left by a killed run
@@ -67,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     size = FULL_SIZE if args.full_size else args.image_size
     try:
-        generate(args.out, args.pairs, args.seed, size, args.frames_per_scene, args.workers)
+        generate(args.out, args.pairs, args.seed, size, args.frames_per_scene, args.workers,
+                 release_quirks=args.release_quirks)
     except (FileExistsError, ValueError) as e:
         print(f"emiff sample: {e}", file=sys.stderr)
         return 2

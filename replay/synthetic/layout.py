@@ -21,6 +21,7 @@ import numpy as np
 
 from emiff_core.geometry.boxes import corners_dair
 from emiff_core.geometry.transforms import inv_T, transform_points
+from replay.synthetic import quirks
 from replay.synthetic.labels import boxes_in, coop_label, single_label, view_stats
 from replay.synthetic.pcd import INFRA_BEAMS_DEG, VEHICLE_BEAMS_DEG, cast, sweep_boxes, write_pcd
 from replay.synthetic.render import render_view, view
@@ -43,6 +44,7 @@ class Plan:
     width: int
     height: int
     frames: tuple[int, ...]
+    release_quirks: bool = False     # write the released files' forms (quirks.py), not the clean ones
 
     @property
     def starts(self) -> tuple[int, ...]:
@@ -53,11 +55,12 @@ class Plan:
         return [f"{VEH_ID_OFFSET + i:06d}" for i in g], [f"{i + INF_BATCH_GAP * s:06d}" for i in g]
 
 
-def make_plan(pairs: int, seed: int, width: int, height: int, frames_per_scene: int) -> Plan:
+def make_plan(pairs: int, seed: int, width: int, height: int, frames_per_scene: int,
+              release_quirks: bool = False) -> Plan:
     if pairs < 1 or frames_per_scene < 1:
         raise ValueError(f"--pairs {pairs} and --frames-per-scene {frames_per_scene} must be >= 1")
     n_full, rest = divmod(pairs, frames_per_scene)
-    plan = Plan(seed, width, height, (frames_per_scene,) * n_full + ((rest,) if rest else ()))
+    plan = Plan(seed, width, height, (frames_per_scene,) * n_full + ((rest,) if rest else ()), release_quirks)
     last_inf = plan.starts[-1] + plan.frames[-1] - 1 + INF_BATCH_GAP * (len(plan.frames) - 1)
     if VEH_ID_OFFSET + pairs - 1 > 999_999 or last_inf > 999_999:
         raise ValueError(f"--pairs {pairs}: ids would exceed 6 digits; use fewer pairs or more frames per scene")
@@ -97,7 +100,7 @@ def _stats_of(scene: Scene, k: int, side: str, cars: list[int], t_s: float, ids:
     return out
 
 
-def _vehicle_files(root: Path, scene: Scene, k: int, vid: str, ids: np.ndarray) -> None:
+def _vehicle_files(root: Path, scene: Scene, k: int, vid: str, ids: np.ndarray, release: bool) -> None:
     """Calibration, single-side labels and point cloud of vehicle frame k."""
     side = root / VEH
     t_img, t_pcd = scene.t_s(scene.veh_image_us[k]), scene.t_s(scene.veh_pcd_us[k])
@@ -108,14 +111,19 @@ def _vehicle_files(root: Path, scene: Scene, k: int, vid: str, ids: np.ndarray) 
     _dump(side / f"calib/camera_intrinsic/{vid}.json", {"cam_K": [_num(v, 6) for v in cam.K.ravel()],
                                                          "cam_D": [_num(v, 6) for v in cam.D]})
     _dump(side / f"calib/lidar_to_camera/{vid}.json", _rt(T_cam_lidar))
-    _dump(side / f"calib/lidar_to_novatel/{vid}.json", {"transform": _rt(scene.T_novatel_lidar)})
+    l2n = _rt(scene.T_novatel_lidar)
+    _dump(side / f"calib/lidar_to_novatel/{vid}.json", quirks.lidar_to_novatel(l2n) if release else {"transform": l2n})
     _dump(side / f"calib/novatel_to_world/{vid}.json", _rt(T_world_novatel))
     # label/camera: cars whose box projects into the image, at the image time (§2)
     others = list(range(1, len(scene.cars)))
     stats = _stats_of(scene, k, "vehicle", others, t_img, ids)
     seen = [i for i in others if stats[i] is not None and np.hypot(*scene.cars_in_lidar(k)[i, :2]) < 150]
     b = boxes_in(inv_T(T_L_lidar), scene.boxes_L(t_img))
-    _dump(side / f"label/camera/{vid}.json", [single_label(scene.cars[i].kind, b[i], stats[i], T_cam_lidar) for i in seen])
+    labels = [single_label(scene.cars[i].kind, b[i], stats[i], T_cam_lidar) for i in seen]
+    if release:    # far cars the camera sees: 2D-only objects (3d_dimensions int 0), as released
+        labels += [quirks.two_d_only(single_label(scene.cars[i].kind, b[i], stats[i], T_cam_lidar))
+                   for i in others if stats[i] is not None and i not in seen]
+    _dump(side / f"label/camera/{vid}.json", labels)
     # label/lidar: all cars around the vehicle at the point-cloud time, in that sweep's LiDAR frame; the
     # margin over scene.labelled's range keeps every cooperative object in it despite tens of ms of motion
     T_L_lidar_p = scene.T_L_lidar(t_pcd)
@@ -127,7 +135,7 @@ def _vehicle_files(root: Path, scene: Scene, k: int, vid: str, ids: np.ndarray) 
     write_pcd(side / f"velodyne/{vid}.pcd", cast(T_L_lidar_p, sweep_boxes(scene.cars, t_pcd, True), VEHICLE_BEAMS_DEG, rng))
 
 
-def _infra_files(root: Path, scene: Scene, k: int, iid: str, ids: np.ndarray) -> None:
+def _infra_files(root: Path, scene: Scene, k: int, iid: str, ids: np.ndarray, release: bool) -> None:
     """Calibration (true pose minus the system error offset, §3), labels and point cloud of infra frame k."""
     side = root / INF
     t_img, t_pcd = scene.t_s(scene.inf_image_us[k]), scene.t_s(scene.inf_pcd_us[k])
@@ -139,34 +147,45 @@ def _infra_files(root: Path, scene: Scene, k: int, iid: str, ids: np.ndarray) ->
     written["translation"][0][0] = _num(T_world_vl[0, 3] - dx, 6)
     written["translation"][1][0] = _num(T_world_vl[1, 3] - dy, 6)
     written["relative_error"] = {"delta_x": "" if delta is None else dx, "delta_y": "" if delta is None else dy}
-    _dump(side / f"calib/camera_intrinsic/{iid}.json", {"cam_K": [_num(v, 6) for v in cam.K.ravel()],
-                                                         "cam_D": [_num(v, 6) for v in cam.D]})
-    _dump(side / f"calib/virtuallidar_to_camera/{iid}.json", _rt(T_cam_vl))
+    intrinsic = {"cam_K": [_num(v, 6) for v in cam.K.ravel()], "cam_D": [_num(v, 6) for v in cam.D]}
+    v2c = _rt(T_cam_vl)
+    if release:    # non-rigid virtuallidar_to_camera and a CameraInfo dump, same projection (quirks.py)
+        v2c, K_written = quirks.infra_camera(v2c, cam.K)
+        intrinsic = quirks.camera_info_dump(K_written, cam.D, cam.width, cam.height, f"172_18_8_{scene.intersection}")
+    _dump(side / f"calib/camera_intrinsic/{iid}.json", intrinsic)
+    _dump(side / f"calib/virtuallidar_to_camera/{iid}.json", v2c)
     _dump(side / f"calib/virtuallidar_to_world/{iid}.json", written)
     cars = list(range(len(scene.cars)))      # the ego vehicle is a car on the road for the infrastructure
     stats = _stats_of(scene, k, "infra", cars, t_img, ids)
     T_vl_L = inv_T(scene.T_L_vlidar)
     b = boxes_in(T_vl_L, scene.boxes_L(t_img))
     seen = [i for i in cars if stats[i] is not None and np.hypot(*b[i, :2]) < 150]
-    _dump(side / f"label/camera/{iid}.json", [single_label(scene.cars[i].kind, b[i], stats[i], T_cam_vl) for i in seen])
+    form = (lambda lab, i: quirks.infra_single_label(lab, stats[i] is not None)) if release else (lambda lab, i: lab)
+    _dump(side / f"label/camera/{iid}.json",
+          [form(single_label(scene.cars[i].kind, b[i], stats[i], T_cam_vl), i) for i in seen])
     b = boxes_in(T_vl_L, scene.boxes_L(t_pcd))
     near = [i for i in cars if np.hypot(*b[i, :2]) <= 120]
-    _dump(side / f"label/virtuallidar/{iid}.json", [single_label(scene.cars[i].kind, b[i], stats[i], T_cam_vl) for i in near])
+    _dump(side / f"label/virtuallidar/{iid}.json",
+          [form(single_label(scene.cars[i].kind, b[i], stats[i], T_cam_vl), i) for i in near])
     rng = np.random.default_rng([scene.seed, 6, scene.index, k])
     write_pcd(side / f"velodyne/{iid}.pcd", cast(scene.T_L_vlidar, sweep_boxes(scene.cars, t_pcd, False), INFRA_BEAMS_DEG, rng))
 
 
-def _coop_labels(scene: Scene, k: int, ids: np.ndarray) -> list[dict]:
+def _coop_labels(scene: Scene, k: int, ids: np.ndarray, release: bool) -> list[dict]:
     """cooperative/label_world: boxes at the vehicle image time, in scene.labelled(k) order."""
     t = scene.t_s(scene.veh_image_us[k])
     cars = scene.labelled(k)
     stats = _stats_of(scene, k, "vehicle", cars, t, ids)
     T_cam_L = view(scene, k, "vehicle")[1]
     boxes = scene.boxes_L(t)
-    return [coop_label(scene.cars[i].kind, boxes[i], scene.T_world_L, stats[i], T_cam_L, scene.deltas[k]) for i in cars]
+    labels = [coop_label(scene.cars[i].kind, boxes[i], scene.T_world_L, stats[i], T_cam_L, scene.deltas[k]) for i in cars]
+    if release:
+        labels = [quirks.label_world_item(lab, stats[i] is not None) for lab, i in zip(labels, cars)]
+    return labels
 
 
-def _infos(scene: Scene, k: int, vid: str, iid: str, vids: list[str], iids: list[str]) -> tuple[dict, dict, dict]:
+def _infos(scene: Scene, k: int, vid: str, iid: str, vids: list[str], iids: list[str],
+           release: bool) -> tuple[dict, dict, dict]:
     """The data_info entries of pair k (§1): every value a string, paths relative to the side folder."""
     common = {"batch_id": str(scene.index), "intersection_loc": f"yizhuang{scene.intersection + 1:02d}"}
     veh = {"image_path": f"image/{vid}.jpg", "image_timestamp": str(int(scene.veh_image_us[k])),
@@ -184,11 +203,15 @@ def _infos(scene: Scene, k: int, vid: str, iid: str, vids: list[str], iids: list
            "calib_virtuallidar_to_world_path": f"calib/virtuallidar_to_world/{iid}.json",
            "label_camera_std_path": f"label/camera/{iid}.json", "label_lidar_std_path": f"label/virtuallidar/{iid}.json",
            **common, "batch_start_id": iids[0], "batch_end_id": iids[-1]}
+    if release:    # both batch-key forms on the infra side, flat infra ids on the vehicle side (quirks.py)
+        inf_keys, veh_keys = quirks.batch_keys(iids)
+        inf = {k2: v for k2, v in inf.items() if not k2.startswith("batch_") or k2 == "batch_id"} | inf_keys
+        veh = {k2: v for k2, v in veh.items() if not k2.startswith("batch_") or k2 == "batch_id"} | veh_keys
     d = scene.deltas[k]
     coop = {"infrastructure_image_path": f"{INF}/image/{iid}.jpg", "infrastructure_pointcloud_path": f"{INF}/velodyne/{iid}.pcd",
             "vehicle_image_path": f"{VEH}/image/{vid}.jpg", "vehicle_pointcloud_path": f"{VEH}/velodyne/{vid}.pcd",
             "cooperative_label_path": f"cooperative/label_world/{vid}.json",
-            "system_error_offset": "" if d is None else {"delta_x": d[0], "delta_y": d[1]}}
+            "system_error_offset": quirks.offset(d) if release else "" if d is None else {"delta_x": d[0], "delta_y": d[1]}}
     return veh, inf, coop
 
 
@@ -203,10 +226,10 @@ def write_scene(root: Path, plan: Plan, s: int) -> list[tuple[dict, dict, dict]]
         img_i, ids_i = render_view(scene, k, "infra")
         _jpeg(root / VEH / f"image/{vid}.jpg", img_v)
         _jpeg(root / INF / f"image/{iid}.jpg", img_i)
-        _vehicle_files(root, scene, k, vid, ids_v)
-        _infra_files(root, scene, k, iid, ids_i)
-        _dump(root / f"cooperative/label_world/{vid}.json", _coop_labels(scene, k, ids_v))
-        out.append(_infos(scene, k, vid, iid, vids, iids))
+        _vehicle_files(root, scene, k, vid, ids_v, plan.release_quirks)
+        _infra_files(root, scene, k, iid, ids_i, plan.release_quirks)
+        _dump(root / f"cooperative/label_world/{vid}.json", _coop_labels(scene, k, ids_v, plan.release_quirks))
+        out.append(_infos(scene, k, vid, iid, vids, iids, plan.release_quirks))
     return out
 
 
@@ -266,5 +289,7 @@ def write_dataset(root: Path, plan: Plan, workers: int = 1, progress=sys.stderr)
     entries = [e for s in range(len(jobs)) for e in results[s]]
     _dump(root / VEH / "data_info.json", [e[0] for e in entries])
     _dump(root / INF / "data_info.json", [e[1] for e in entries])
-    _dump(root / "cooperative/data_info.json", [e[2] for e in entries])
+    coop = [c for s in range(len(jobs)) for c in (quirks.repeat_a_vehicle_frame(results[s]) if plan.release_quirks
+                                                  else [e[2] for e in results[s]])]
+    _dump(root / "cooperative/data_info.json", coop)
     write_split(root, plan)

@@ -120,9 +120,8 @@ def _vehicle_files(root: Path, scene: Scene, k: int, vid: str, ids: np.ndarray, 
     seen = [i for i in others if stats[i] is not None and np.hypot(*scene.cars_in_lidar(k)[i, :2]) < 150]
     b = boxes_in(inv_T(T_L_lidar), scene.boxes_L(t_img))
     labels = [single_label(scene.cars[i].kind, b[i], stats[i], T_cam_lidar) for i in seen]
-    if release:    # far cars the camera sees: 2D-only objects (3d_dimensions int 0), as released
-        labels += [quirks.two_d_only(single_label(scene.cars[i].kind, b[i], stats[i], T_cam_lidar))
-                   for i in others if stats[i] is not None and i not in seen]
+    if release:    # about 1 object in 9 is 2D-only (3d_dimensions int 0), as released
+        labels = [quirks.two_d_only(lab) if n % 9 == 4 else lab for n, lab in enumerate(labels)]
     _dump(side / f"label/camera/{vid}.json", labels)
     # label/lidar: all cars around the vehicle at the point-cloud time, in that sweep's LiDAR frame; the
     # margin over scene.labelled's range keeps every cooperative object in it despite tens of ms of motion

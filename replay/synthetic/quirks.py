@@ -10,8 +10,8 @@ format fact measured on them (docs/dataset.md) instead of the clean form of the 
   - system_error_offset is always a dict, int 0 deltas where there is no offset;
   - label_world types are lower case; objects the vehicle camera does not see are infra-derived (string
     states/alpha, no `rotation`); no object has a system_error_offset;
-  - infra label/camera holds string states/alpha ("3" where unknown) and string 3d_location; vehicle
-    label/camera adds 2D-only objects (int 0 dimensions) for far cars;
+  - infra label/camera holds string states/alpha ("3" where unknown) and string 3d_location; in vehicle
+    label/camera about one object in nine is 2D-only (int 0 dimensions);
   - one vehicle frame per scene is in a second cooperative pair, with the next infrastructure frame.
 """
 from __future__ import annotations

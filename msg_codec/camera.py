@@ -44,8 +44,8 @@ def stamp_to_ns(t: Time) -> int:
 
 # ---- rotations -------------------------------------------------------------------------------------------------------
 def nearest_rotation(R: np.ndarray) -> np.ndarray:
-    """Closest proper rotation to R (Frobenius norm, by SVD). DAIR-V2X stores some rotations with few digits,
-    so they are not exactly orthonormal (ARCHITECTURE.md §3); a quaternion needs a true rotation."""
+    """Closest proper rotation to R (Frobenius norm, by SVD): a quaternion needs a true rotation. Only the
+    rigid part of a pose goes through it; a non-rigid camera is split first (split_camera)."""
     R = np.asarray(R, dtype=np.float64)
     if R.shape != (3, 3) or not np.isfinite(R).all():
         raise MessageFieldError(f"rotation: expected finite (3, 3), got {R.shape} {R.ravel().tolist()}")
@@ -128,8 +128,8 @@ def join_camera(T_world_c: np.ndarray, S: np.ndarray) -> np.ndarray:
 
 # ---- PoseStamped -----------------------------------------------------------------------------------------------------
 def pose_msg(T: np.ndarray, stamp_ns: int, frame_id: str = "world") -> PoseStamped:
-    """(4, 4) T_frame<-child -> PoseStamped (the child's pose in `frame_id`). The rotation is orthonormalised
-    by SVD before it becomes a quaternion (ARCHITECTURE.md §3)."""
+    """(4, 4) rigid T_frame<-child -> PoseStamped (the child's pose in `frame_id`). The rotation goes through
+    nearest_rotation (a no-op for a true rotation); a camera's affine pose goes through split_camera first."""
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise MessageFieldError(f"pose T: expected finite (4, 4), got {T.shape}")

@@ -47,7 +47,7 @@ def load_pairs(root: Path | str, split: str = "all", split_file: Path | str | No
 
     split: "all" (no split file needed) or a key of `cooperative_split` (train/val/test/test_A), selected by
       vehicle id; the split file is `split_file`, else ROOT/cooperative-split-data.json, else the bundled copy.
-    async_k: VIC-Async-k (spec §8): infra frame i -> i-k; a pair is dropped when i-k is before the start of
+    async_k: VIC-Async-k (docs/dataset.md): infra frame i -> i-k; a pair is dropped when i-k is before the start of
       the batch range holding i or missing from the infra data_info (dropped pairs are counted in the log).
     A vehicle frame listed in several cooperative pairs keeps its first pair (one warning with the count).
     limit: keep the first `limit` pairs after the split and async filters.

@@ -187,3 +187,25 @@ def test_every_pair_rebuilt_with_written_matrices_only(tmp_path):
     assert [(p.vehicle_id, p.infra_id) for p in pairs] == PAIRS
     assert {p.infra_id for p in pairs if abs(np.linalg.det(p.E_i[:3, :3]) - 1) > 0.1} == \
         set(NON_RIGID) & {i for _, i in PAIRS}
+
+
+def test_repeated_vehicle_frame_gives_one_frame_in_results_and_evaluation(fixture_dir, tmp_path, capsys):
+    """emiff eval on the fixture (4 cooperative entries, 3 vehicle frames) equals emiff eval on a copy
+    without the repeated entry: 3 frames, the same numbers."""
+    from emiff_cli import eval_cmd
+    from emiff_core.results import write_results
+    root, truth = fixture_dir
+    res_dir = tmp_path / "res"
+    for vid in ("000010", "000011"):
+        boxes = truth.boxes[vid]
+        write_results(res_dir, vid, boxes, np.linspace(0.9, 0.8, len(boxes)), 100)
+    single = tmp_path / "single"
+    shutil.copytree(root, single)
+    coop = _json(single / "cooperative/data_info.json")
+    (single / "cooperative/data_info.json").write_text(json.dumps(coop[:len(PAIRS)]))
+    out = {}
+    for name, data in (("repeated", root), ("single", single)):
+        assert eval_cmd.main(["--results", str(res_dir), "--data", str(data), "--split", "all", "--json"]) == 0
+        out[name] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["repeated"] == out["single"] and out["repeated"]["frames"] == 3
+    assert out["repeated"]["bev"]["0.5"]["overall"] == 66.67

@@ -1,4 +1,4 @@
-"""Session data for the node tests: a few small synthetic pairs as an MCAP, a tiny checkpoint whose boxes
+"""Session data for the node tests: a few small synthetic pairs (`emiff sample --release-quirks`) as an MCAP, a tiny checkpoint whose boxes
 come out (deterministic init, classifier spread so scores differ by more than float noise), and the
 offline model's detections for those pairs (emiff_core.infer: the model as trained, no ROS)."""
 from __future__ import annotations
@@ -60,7 +60,9 @@ def tiny_set(tmp_path_factory) -> TinySet:
     from replay.synthetic.cli import generate
     base = tmp_path_factory.mktemp("tiny_set")
     root = base / "dair"
-    generate(root, N_PAIRS, SEED, IMAGE_SIZE, FRAMES_PER_SCENE, workers=1, progress=None)
+    # the released files' forms, a non-rigid infrastructure camera (det 0.81) included: the nodes get it
+    # over ROS as pose + CameraInfo r and must still give the offline boxes
+    generate(root, N_PAIRS, SEED, IMAGE_SIZE, FRAMES_PER_SCENE, workers=1, progress=None, release_quirks=True)
     convert(root, base / "pairs.mcap", split="all", progress=False)
     pairs = load_pairs(root, split="all")
     stamps = [p.vehicle_stamp_us for p in pairs]

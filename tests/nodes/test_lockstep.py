@@ -18,6 +18,9 @@ WIRE = "int8-per-channel"
 
 
 def test_lockstep_online_equals_offline(ros_domain, tiny_set, tmp_path):
+    import numpy as np
+    # a non-rigid infrastructure camera, as released: it travels as pose + CameraInfo r (docs/dataset.md)
+    assert all(abs(np.linalg.det(p.E_i[:3, :3]) - 0.81) < 1e-3 for p in tiny_set.pairs)
     bus = Bus(ros_domain)  # listens only: detections and diagnostics
     ck = str(tiny_set.checkpoint)
     inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]

@@ -1,7 +1,8 @@
 """Typed hand-offs between the DAIR-V2X-C reader and everything that consumes it.
 
 Frames and naming as in emiff_core/geometry/transforms.py (T_a_b maps b -> a), boxes as in
-emiff_core/geometry/boxes.py. Everything geometric is float64.
+emiff_core/geometry/boxes.py. Everything geometric is float64, calibration exactly as released (affine
+maps, true inverses; docs/dataset.md).
 """
 from __future__ import annotations
 
@@ -18,7 +19,8 @@ class CameraCalib:
     D: np.ndarray              # (5,) cam_D, plumb_bob (never used for projection, as in the toolkit)
     width: int                 # pixels of the JPEG as stored
     height: int
-    T_world_cam: np.ndarray    # (4,4) pose of the camera optical frame in world
+    T_world_cam: np.ndarray    # (4,4) camera optical frame -> world, affine as released (the released
+                               # infrastructure camera is not rigid: det ~1/0.81; docs/dataset.md)
 
 
 @dataclass(frozen=True)

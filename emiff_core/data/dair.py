@@ -28,8 +28,8 @@ import numpy as np
 
 from emiff_core.data.errors import DatasetError
 from emiff_core.data.jpeg import jpeg_size
-from emiff_core.data.parse import (describe, field, flat, frame_id, matrices, matrix, number, number_or_zero,
-                                   read_json_dict, read_json_list, affine, stamp_us, text)
+from emiff_core.data.parse import (affine, describe, field, flat, frame_id, matrices, matrix, number,
+                                   number_or_zero, read_json_dict, read_json_list, stamp_us, text)
 from emiff_core.data.splits import cooperative_split_ids, resolve_split_file
 from emiff_core.data.types import CameraCalib, PairSample
 from emiff_core.geometry.boxes import boxes_from_dair_corners
@@ -47,8 +47,8 @@ def load_pairs(root: Path | str, split: str = "all", split_file: Path | str | No
 
     split: "all" (no split file needed) or a key of `cooperative_split` (train/val/test/test_A), selected by
       vehicle id; the split file is `split_file`, else ROOT/cooperative-split-data.json, else the bundled copy.
-    async_k: VIC-Async-k (docs/dataset.md): infra frame i -> i-k; a pair is dropped when i-k is before the start of
-      the batch range holding i or missing from the infra data_info (dropped pairs are counted in the log).
+    async_k: VIC-Async-k (docs/dataset.md): infra frame i -> i-k; a pair is dropped when i-k is before the
+      start of the batch range holding i or missing from the infra data_info (counted in the log).
     A vehicle frame listed in several cooperative pairs keeps its first pair (one warning with the count).
     limit: keep the first `limit` pairs after the split and async filters.
     Raises DatasetError (one line: file, field, expected, got) on any missing or malformed input.

@@ -204,8 +204,10 @@ def _infos(scene: Scene, k: int, vid: str, iid: str, vids: list[str], iids: list
            **common, "batch_start_id": iids[0], "batch_end_id": iids[-1]}
     if release:    # both batch-key forms on the infra side, flat infra ids on the vehicle side (quirks.py)
         inf_keys, veh_keys = quirks.batch_keys(iids)
-        inf = {k2: v for k2, v in inf.items() if not k2.startswith("batch_") or k2 == "batch_id"} | inf_keys
+        inf = {k2: v for k2, v in inf.items() if not k2.startswith("batch_") or k2 == "batch_id"} | inf_keys \
+            | quirks.infra_device_keys(scene.intersection)
         veh = {k2: v for k2, v in veh.items() if not k2.startswith("batch_") or k2 == "batch_id"} | veh_keys
+        veh = dict(reversed(list(veh.items())))     # key order varies in the released files
     d = scene.deltas[k]
     coop = {"infrastructure_image_path": f"{INF}/image/{iid}.jpg", "infrastructure_pointcloud_path": f"{INF}/velodyne/{iid}.pcd",
             "vehicle_image_path": f"{VEH}/image/{vid}.jpg", "vehicle_pointcloud_path": f"{VEH}/velodyne/{vid}.pcd",

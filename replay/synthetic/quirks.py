@@ -6,7 +6,8 @@ format fact measured on them (docs/dataset.md) instead of the clean form of the 
   - the infrastructure intrinsic file is a whole ROS CameraInfo dump (P is not cam_K);
   - lidar_to_novatel carries `header`, `frame` "ENU" and `child_frame_id` beside `transform`;
   - infra data_info holds both a wide flat batch_start_id/batch_end_id (ids that do not exist) and the
-    true valid_batch_splits; vehicle entries carry those flat infra ids (not vehicle ids);
+    true valid_batch_splits, plus camera_ip/camera_id/lidar_id; vehicle entries carry those flat infra ids
+    (not vehicle ids), with their keys in another order;
   - system_error_offset is always a dict, int 0 deltas where there is no offset;
   - label_world types are lower case; objects the vehicle camera does not see are infra-derived (string
     states/alpha, no `rotation`); no object has a system_error_offset;
@@ -54,6 +55,11 @@ def batch_keys(iids: list[str]) -> tuple[dict, dict]:
     start, end = int(iids[0]), int(iids[-1])
     flat = {"batch_start_id": f"{max(0, start - FLAT_MARGIN):06d}", "batch_end_id": f"{end + FLAT_MARGIN:06d}"}
     return {**flat, "valid_batch_splits": [{"batch_start_id": iids[0], "batch_end_id": iids[-1]}]}, dict(flat)
+
+
+def infra_device_keys(intersection: int) -> dict:
+    """The infrastructure device fields of a released infra data_info entry (no `ip`)."""
+    return {"camera_ip": f"172_18_8_{100 + intersection}", "camera_id": str(intersection), "lidar_id": str(intersection)}
 
 
 def offset(delta) -> dict:

@@ -185,7 +185,8 @@ def _write_infra(root: Path, truth: Truth, n: int, iid: str) -> dict:
              "calib_virtuallidar_to_camera_path": f"calib/virtuallidar_to_camera/{iid}.json",
              "calib_virtuallidar_to_world_path": f"calib/virtuallidar_to_world/{iid}.json",
              "label_camera_std_path": f"label/camera/{iid}.json",
-             "label_lidar_std_path": f"label/virtuallidar/{iid}.json", "intersection_loc": "yizhuang09"}
+             "label_lidar_std_path": f"label/virtuallidar/{iid}.json", "intersection_loc": "yizhuang09",
+             "camera_ip": "172_18_8_107", "camera_id": "1", "lidar_id": "1"}      # released device keys, no `ip`
     if iid == "000099":
         entry.update(batch_id="5", batch_start_id="90", batch_end_id="99")
     elif iid.startswith("0001"):

@@ -105,7 +105,17 @@ def synthetic(tmp_path_factory) -> Path:
     return root
 
 
-@pytest.mark.parametrize("source", ["dair", "synthetic"])
+@pytest.fixture(scope="module")
+def synthetic_release(tmp_path_factory) -> Path:
+    """3 pairs in the released files' forms (non-rigid infrastructure camera, a repeated vehicle frame)."""
+    root = tmp_path_factory.mktemp("syn_release") / "dair"
+    subprocess.run([EMIFF, "sample", str(root), "--pairs", "3", "--seed", "5", "--image-size", "320x180",
+                    "--frames-per-scene", "3", "--workers", "1", "--release-quirks"],
+                   check=True, capture_output=True, timeout=300)
+    return root
+
+
+@pytest.mark.parametrize("source", ["dair", "synthetic", "synthetic_release"])
 def test_mcap_decodes_independently_to_the_dataset(source, request, tmp_path, capsys):
     root = request.getfixturevalue(source)
     out = tmp_path / "pairs.mcap"
@@ -236,9 +246,11 @@ def _raw_world_to_pixels(root: Path, vid: str, iid: str, coop_entry: dict) -> di
     return {"vehicle": P_v, "infrastructure": P_i}
 
 
-def test_gt_corners_project_from_the_mcap_alone_as_with_the_released_matrices(dair, tmp_path):
+@pytest.mark.parametrize("source", ["dair", "synthetic_release"])
+def test_gt_corners_project_from_the_mcap_alone_as_with_the_released_matrices(source, request, tmp_path):
     """Pixels of every label_world corner from the MCAP's camera_info (k, r) and camera pose, decoded with
     mcap_ros2, equal the released projection P (raw JSON matrices) within 0.5 px; a camera is non-rigid."""
+    dair = request.getfixturevalue(source)
     out = tmp_path / "pairs.mcap"
     assert conv.main([str(dair), str(out), "--no-progress"]) == 0
     rows, _, meta = decode_all(out)

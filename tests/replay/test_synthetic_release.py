@@ -45,6 +45,7 @@ def test_every_release_form_is_written(release):
     assert len(set(vids)) == PAIRS
     vehicle_ids = {e["image_path"][-10:-4] for e in veh}
     for e in inf:
+        assert {"camera_ip", "camera_id", "lidar_id"} <= set(e) and "ip" not in e
         (r,) = e["valid_batch_splits"]
         assert int(e["batch_start_id"]) <= int(r["batch_start_id"]) <= int(r["batch_end_id"]) < int(e["batch_end_id"])
         A = np.array(_load(release / "infrastructure-side" / e["calib_virtuallidar_to_camera_path"])["rotation"])

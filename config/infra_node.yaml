@@ -1,17 +1,18 @@
-# Parameters of emiff_infra_node (defaults shown).
+# Parameters of emiff_infra_node (defaults shown). Keyed `/**` so that the file applies whatever the node's
+# name or namespace (`-r __ns:=/rsu7`, `-r __node:=rsu7_infra`):
 #   python -m emiff_infra_node --ros-args --params-file config/infra_node.yaml
-# Topic names can also be remapped: --ros-args -r /infrastructure/emiff/feature:=/rsu7/feature
-emiff_infra_node:
+#   python -m emiff_infra_node --ros-args -r __ns:=/rsu7 --params-file config/infra_node.yaml
+# Topics are relative names (infrastructure/camera/image/compressed, infrastructure/camera/camera_info,
+# infrastructure/camera/pose -> infrastructure/emiff/feature), so a namespace moves them all; remap one with
+# -r infrastructure/emiff/feature:=/site/feature. /diagnostics stays absolute (the ROS convention).
+# A wrong type or value stops the node with one line and exit code 2; wire and zstd can change at run time.
+/**:
   ros__parameters:
     checkpoint: ""            # "" = the shipped lite checkpoint (emiff_core/checkpoints/lite_synthetic.pt)
     preset: ""                # "" = the checkpoint's; otherwise must equal it (paper | lite | tiny)
     device: cpu               # cpu | cuda | cuda:1
-    wire: fp32                # fp32 (paper) | fp16 | int8-per-tensor | int8-per-channel
-    zstd: false               # lossless zstd on the tensor payload
+    wire: fp32                # fp32 (paper) | fp16 | int8-per-tensor | int8-per-channel   (runtime)
+    zstd: false               # lossless zstd on the tensor payload                        (runtime)
     threads: 0                # torch intra-op threads, 0 = torch's default
-    sync_queue: 10            # frames (stamps) waiting for image + camera_info + pose before the oldest is dropped
-    image_topic: /infrastructure/camera/image/compressed
-    camera_info_topic: /infrastructure/camera/camera_info
-    pose_topic: /infrastructure/camera/pose
-    feature_topic: /infrastructure/emiff/feature
-    diagnostics_topic: /diagnostics
+    sensor_qos: best_effort   # best_effort matches RELIABLE and BEST_EFFORT publishers; reliable: lossless replays
+    frame_id: infrastructure_camera   # header.frame_id of the feature messages

@@ -1,19 +1,22 @@
-# Parameters of emiff_vehicle_node (defaults shown).
+# Parameters of emiff_vehicle_node (defaults shown). Keyed `/**` so that the file applies whatever the node's
+# name or namespace:
 #   python -m emiff_vehicle_node --ros-args --params-file config/vehicle_node.yaml
-emiff_vehicle_node:
+#   python -m emiff_vehicle_node --ros-args -r __ns:=/car3 --params-file config/vehicle_node.yaml \
+#       -r infrastructure/emiff/feature:=/rsu7/infrastructure/emiff/feature
+# Topics are relative: vehicle/camera/image/compressed, vehicle/camera/camera_info, vehicle/camera/pose,
+# vehicle/pose, infrastructure/emiff/feature -> vehicle/emiff/detections; /diagnostics is absolute.
+# A wrong type or value stops the node with one line and exit code 2; (runtime) ones can change while it runs.
+/**:
   ros__parameters:
     checkpoint: ""            # "" = the shipped lite checkpoint
     preset: ""                # "" = the checkpoint's; otherwise must equal it
     device: cpu
-    max_age_ms: 200.0         # a feature is usable for a vehicle frame when |stamp difference| <= this
-    wait_ms: 300.0            # how long a vehicle frame waits for a not-yet-used feature before it goes on
-                              # (re-using the newest one within max_age, else vehicle-only)
     threads: 0
-    sync_queue: 10            # frames waiting for image + camera_info + camera pose + vehicle pose
-    image_topic: /vehicle/camera/image/compressed
-    camera_info_topic: /vehicle/camera/camera_info
-    camera_pose_topic: /vehicle/camera/pose
-    pose_topic: /vehicle/pose
-    feature_topic: /infrastructure/emiff/feature
-    detections_topic: /vehicle/emiff/detections
-    diagnostics_topic: /diagnostics
+    max_age_ms: 200.0         # a feature serves a vehicle frame when |stamp difference| <= this   (runtime)
+    wait_ms: 300.0            # how long a frame waits for a not-yet-used feature before it goes on
+                              # (re-using the newest one within max_age, else vehicle-only)     (runtime)
+    max_pose_gap_ms: 250.0    # the vehicle poses around an image stamp may be this far apart     (runtime)
+    pose_wait_ms: 200.0       # how long an image waits for a vehicle pose at or after its stamp  (runtime)
+    pose_buffer: 400          # vehicle poses kept (4 s at 100 Hz)
+    sensor_qos: best_effort   # best_effort matches RELIABLE and BEST_EFFORT publishers; reliable: lossless replays
+    frame_id: vehicle_lidar   # frame of the detections

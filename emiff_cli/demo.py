@@ -100,11 +100,16 @@ def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) ->
 
 def finalize_recording(rec_path: Path, input_mcap: Path, out_mcap: Path, args_meta: dict[str, str]) -> None:
     """OUT/demo.mcap = the recording (exact CDR lengths) + the pair ids, so `emiff eval --mcap` can score it."""
-    from replay.convert import METADATA_PAIRS
-    from replay.mcap_io import McapWriter, exact_cdr, iter_raw, msg_class, read_metadata
+    from replay.convert import METADATA_PAIRS, TF_TYPE
+    from replay.mcap_io import McapWriter, exact_cdr, iter_raw, msg_class, read_metadata, read_summary
     classes: dict[str, type] = {}
     with McapWriter(out_mcap, library="emiff demo") as w:
+        for c in read_summary(rec_path).channels:   # the recorded offered QoS (and TF channels) carried over
+            w.channel(c.topic, c.type_name, c.offered_qos)
         for m in iter_raw(rec_path):
+            if m.type_name == TF_TYPE:   # written by the recorder itself (no rclpy class): already exact
+                w.write(m.topic, m.type_name, m.data, m.log_time_ns, m.publish_time_ns)
+                continue
             cls = classes.setdefault(m.type_name, msg_class(m.type_name))
             w.write(m.topic, m.type_name, exact_cdr(m.data, cls), m.log_time_ns, m.publish_time_ns)
         w.add_metadata(METADATA_PAIRS, read_metadata(input_mcap)[METADATA_PAIRS])

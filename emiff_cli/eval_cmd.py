@@ -7,7 +7,8 @@
 GT comes from the DAIR-V2X-C reader (emiff_core.data.load_pairs: cooperative data_info order, car superclass,
 world_8_points), mapped to vehicle_lidar with the true inverse of T_world_vehicle_lidar (the toolkit uses
 np.matrix(R).I). A split frame without a result file is scored as an empty prediction (no box) and counted;
-result files of frames outside the split are ignored and counted. Protocol: emiff_core/evaluate.py.
+result files of frames outside the split are ignored and counted. With --mcap only the recorded frames are
+scored (a recording of 10 frames is not 170 empty ones), and the split frames absent from it are counted. Protocol: emiff_core/evaluate.py.
 With --json the LAST stdout line is the result object (NaN written as null).
 """
 from __future__ import annotations
@@ -114,6 +115,13 @@ def main(argv: list[str] | None = None) -> int:
         pairs = load_pairs(args.data, args.split, split_file=args.split_file, async_k=args.async_k)
         if not pairs:
             raise _Exit(f"emiff eval: split {args.split!r} of {args.data} has no frames")
+        absent = 0
+        if args.mcap is not None:   # score exactly what was recorded
+            recorded = [p for p in pairs if p.vehicle_id in results]
+            absent = len(pairs) - len(recorded)
+            if not recorded:
+                raise _Exit(f"emiff eval: {args.mcap} holds none of the {len(pairs)} frames of split {args.split!r}", 2)
+            pairs = recorded
         res, ev, missing, extra = score(pairs, results, args.protocol)
     except _Exit as e:
         print(str(e), file=sys.stderr)
@@ -121,11 +129,15 @@ def main(argv: list[str] | None = None) -> int:
     except (ResultsError, EvalError, DatasetError, OSError, ValueError) as e:
         print(f"emiff eval: {e}", file=sys.stderr)
         return 1
-    print(f"{len(results)} result files; {missing} of {len(pairs)} split frames have none and are scored as "
-          f"empty predictions; {extra} files outside the split ignored")
+    if args.mcap is not None:
+        print(f"{len(pairs)} recorded frames of split {args.split!r} scored; {absent} split frames are not in the "
+              f"recording and are not scored; {extra} recorded frames outside the split ignored")
+    else:
+        print(f"{len(results)} result files; {missing} of {len(pairs)} split frames have none and are scored as "
+              f"empty predictions; {extra} files outside the split ignored")
     print(format_table(res, ev.num_gt(), args.protocol))
     if args.json:
-        print(json.dumps(_json_safe(res)))
+        print(json.dumps(_json_safe({**res, "absent": absent} if args.mcap is not None else res)))
     return 0
 
 

@@ -12,7 +12,7 @@ file without an empty-array special case. The reader accepts that dummy and an e
 what the file holds (the dummy row included; the evaluator drops it by label).
 
 Writes are atomic (a temporary file in the same folder, then os.replace), so a reader never sees half a
-file. Reading is strict: json only (no pickle/eval), every field checked, one-line ResultsError naming the
+file; files are mode 0644. Reading is strict: json only (no pickle/eval), every field checked, one-line ResultsError naming the
 file, the field, what was expected and what was found.
 """
 from __future__ import annotations
@@ -29,6 +29,7 @@ import numpy as np
 from emiff_core.geometry.boxes import corners_mmdet3d
 
 CAR_LABEL = 2
+RESULT_MODE = 0o644                        # rw-r--r--, as an ordinary open() under the usual umask 022
 MAX_FILE_BYTES = 64 * 1024 * 1024          # a frame of a few hundred boxes is a few tens of kB
 _ID = re.compile(r"^[0-9]{6}$")
 
@@ -71,6 +72,7 @@ def write_results(out_dir: Path | str, vehicle_id: str, boxes: np.ndarray, score
     text = json.dumps(frame_record(boxes, scores, ab_cost))
     fd, tmp = tempfile.mkstemp(prefix=f".{vehicle_id}.", suffix=".tmp", dir=out)
     try:
+        os.fchmod(fd, RESULT_MODE)   # mkstemp makes 0600; a result file is for others to read too
         with os.fdopen(fd, "w") as f:
             f.write(text)
         os.replace(tmp, path)

@@ -1,7 +1,9 @@
-"""emiff_infra_node: /infrastructure/camera/{image/compressed, camera_info, pose} -> /infrastructure/emiff/feature.
+"""emiff_infra_node: infrastructure camera (image, camera_info, pose) -> infrastructure/emiff/feature.
 
-A thin rclpy shell (STYLE.md §9) around core.py: exact-time pairing of the three inputs (msg_codec.sync),
-InfraHalf, the msg_codec frame (ARCHITECTURE.md §3). Stamp of the feature = infrastructure image stamp.
+A thin rclpy shell around core.py. The roadside camera is static in `world`: each image is run with the
+latest camera_info and the latest camera pose received (a driver's camera_info at every image, a pose
+published once or now and then); an image before either has arrived is skipped with one log line.
+Stamp of the feature = infrastructure image stamp. Topic names are relative (`-r __ns:=/rsu7` moves them).
 
     python -m emiff_infra_node --ros-args -p checkpoint:=CK.pt -p preset:=lite -p device:=cpu -p wire:=fp32
 """
@@ -9,76 +11,115 @@ from __future__ import annotations
 
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage
 
-from diagnostic_msgs.msg import DiagnosticArray
+from emiff_core.model.detector import WIRES
 from emiff_infra_node import core
 from msg_codec.camera import camera_info_arrays, pose_to_T, stamp_to_ns
 from msg_codec.diagnostics import Level, diagnostic_array
 from msg_codec.errors import CodecError
 from msg_codec.feature_frame import frame_to_msg
-from msg_codec.sync import ExactTimeSync
-from msg_codec.qos import DIAGNOSTICS, FEATURE, SENSOR_SUB
+from msg_codec.params import Param, ParamError, at_least, declare, watch
+from msg_codec.qos import DIAGNOSTICS, FEATURE, SENSOR_QOS
 
 NAME = "emiff_infra_node"
-FRAME_ID = "infrastructure_camera"
-PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "wire": "fp32", "zstd": False, "threads": 0,
-          "sync_queue": 10, "image_topic": "/infrastructure/camera/image/compressed",
-          "camera_info_topic": "/infrastructure/camera/camera_info", "pose_topic": "/infrastructure/camera/pose",
-          "feature_topic": "/infrastructure/emiff/feature", "diagnostics_topic": "/diagnostics"}
+TOPICS = {"image": "infrastructure/camera/image/compressed", "info": "infrastructure/camera/camera_info",
+          "pose": "infrastructure/camera/pose", "feature": "infrastructure/emiff/feature", "diagnostics": "/diagnostics"}
+PARAMS = (
+    Param("checkpoint", "", "checkpoint file; '' = the shipped lite checkpoint"),
+    Param("preset", "", "'' = the checkpoint's; otherwise must equal it"),
+    Param("device", "cpu", "torch device: cpu, cuda, cuda:1"),
+    Param("wire", "fp32", "feature encoding on the link", runtime=True, choices=tuple(WIRES)),
+    Param("zstd", False, "lossless zstd on the tensor payload", runtime=True),
+    Param("threads", 0, "torch intra-op threads, 0 = torch's default", at_least(0)),
+    Param("sensor_qos", "best_effort", "camera and pose subscriptions: best_effort matches every publisher",
+          choices=tuple(SENSOR_QOS)),
+    Param("frame_id", "infrastructure_camera", "frame of the feature message (the roadside camera)"),
+)
 
 
 class InfraNode(Node):
     def __init__(self):
         super().__init__(NAME)
-        p = {k: self.declare_parameter(k, v).value for k, v in PARAMS.items()}
+        try:
+            p = declare(self, PARAMS)
+        except ParamError as e:
+            raise core.SetupError(str(e)) from None
         if p["threads"] > 0:
             import torch
             torch.set_num_threads(p["threads"])
+        self.wire_params = {"wire": p["wire"], "zstd": p["zstd"]}
         self.wire = core.parse_wire(p["wire"], p["zstd"])
+        self.frame_id = p["frame_id"]
         self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"])
-        self.sync = ExactTimeSync(("image", "info", "pose"), queue_size=p["sync_queue"])
+        self.info = None          # (K, (w, h)) of the latest camera_info
+        self.T_world_cam = None   # the latest camera pose
         self.seq = 0
+        self.skipped = 0
         self.busy_s = 0.0    # time inside callbacks, and inside the model call
         self.model_s = 0.0
-        self.io_s = 0.0      # callbacks that completed no frame (camera_info, pose) and diagnostics messages, as the
+        self.io_s = 0.0      # callbacks that ran no frame (camera_info, pose) and diagnostics messages, as the
         # vehicle node's io_s: bench/bench_nodes.py adds the difference between two frames to the frame's callback
-        self.pub = self.create_publisher(CompressedImage, p["feature_topic"], FEATURE)
-        self.diag = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], DIAGNOSTICS)
-        for key, cls, topic in (("info", CameraInfo, p["camera_info_topic"]), ("pose", PoseStamped, p["pose_topic"]),
-                                ("image", CompressedImage, p["image_topic"])):
-            self.create_subscription(cls, topic, lambda msg, key=key: self.on_input(key, msg), SENSOR_SUB)
+        self.pub = self.create_publisher(CompressedImage, TOPICS["feature"], FEATURE)
+        self.diag = self.create_publisher(DiagnosticArray, TOPICS["diagnostics"], DIAGNOSTICS)
+        sensor = SENSOR_QOS[p["sensor_qos"]]
+        for key, cls, cb in (("info", CameraInfo, self.on_info), ("pose", PoseStamped, self.on_pose),
+                             ("image", CompressedImage, self.on_image)):
+            self.create_subscription(cls, TOPICS[key], lambda msg, cb=cb: self._timed(cb, msg), sensor)
+        watch(self, PARAMS, self.apply_param)
         self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} wire {self.wire.format} "
-                               f"on {p['device']}; {p['image_topic']} -> {p['feature_topic']}")
+                               f"on {p['device']}, sensor_qos {p['sensor_qos']}; "
+                               f"{self.resolve_topic_name(TOPICS['image'])} -> {self.resolve_topic_name(TOPICS['feature'])}")
 
-    def on_input(self, key: str, msg) -> None:
+    def apply_param(self, name: str, value) -> None:
+        """wire / zstd: the next frame is encoded the new way (every feature message says how it is encoded)."""
+        self.wire_params[name] = value
+        self.wire = core.parse_wire(self.wire_params["wire"], self.wire_params["zstd"])
+
+    def _timed(self, cb, msg) -> None:
         t0 = time.perf_counter()
-        done = self.sync.add(key, stamp_to_ns(msg.header.stamp), msg)
-        for stamp, had in self.sync.last_dropped:
-            self.get_logger().warning(f"dropped incomplete frame at stamp {stamp} (had {', '.join(had)}; "
-                                      f"{self.sync.dropped} dropped so far)")
-        if done is not None:
-            self.on_frame(done, t0)
-        else:
+        try:
+            ran = cb(msg, t0)
+        except CodecError as e:  # a malformed camera_info or pose: one line, the node stays up
+            self.get_logger().error(f"{type(msg).__name__} at stamp {stamp_to_ns(msg.header.stamp)} dropped: {e}")
+            ran = False
+        if not ran:
             self.io_s += time.perf_counter() - t0
         self.busy_s += time.perf_counter() - t0
 
-    def on_frame(self, m, t0: float) -> None:
+    def on_info(self, msg: CameraInfo, _t0: float) -> bool:
+        K, _, w, h = camera_info_arrays(msg)
+        self.info = (K, (w, h))
+        return False
+
+    def on_pose(self, msg: PoseStamped, _t0: float) -> bool:
+        self.T_world_cam = pose_to_T(msg)
+        return False
+
+    def on_image(self, msg: CompressedImage, t0: float) -> bool:
+        stamp = stamp_to_ns(msg.header.stamp)
+        if self.info is None or self.T_world_cam is None:
+            self.skipped += 1
+            missing = " and ".join(n for n, v in (("camera_info", self.info), ("camera pose", self.T_world_cam)) if v is None)
+            self.get_logger().warning(f"image at stamp {stamp} skipped: no {missing} received yet "
+                                      f"({self.skipped} skipped so far)")
+            return False
         try:
-            K, _, w, h = camera_info_arrays(m["info"])
-            inp = core.InfraInput(bytes(m["image"].data), K, (w, h), pose_to_T(m["pose"]), m.stamp_ns)
+            inp = core.InfraInput(bytes(msg.data), self.info[0], self.info[1], self.T_world_cam, stamp)
             out = core.run_infra(self.cfg, self.model, inp, self.seq, self.wire)
-        except (CodecError, ValueError) as e:  # a bad camera message or image: skip the frame, stay up
-            self.get_logger().error(f"frame at stamp {m.stamp_ns} skipped: {type(e).__name__}: {e}")
-            return
-        self.pub.publish(frame_to_msg(out.frame, m.stamp_ns, FRAME_ID, self.wire.format))
+        except (CodecError, ValueError) as e:  # a bad image: skip the frame, stay up
+            self.get_logger().error(f"frame at stamp {stamp} skipped: {type(e).__name__}: {e}")
+            return True
+        self.pub.publish(frame_to_msg(out.frame, stamp, self.frame_id, self.wire.format))
         self.seq += 1
         self.model_s += out.model_ms / 1e3
         values = {**out.timings_ms, "payload_bytes": out.payload_bytes, "frame_bytes": len(out.frame),
-                  "seq": self.seq - 1, "dropped": self.sync.dropped, "frame_ms": 1e3 * (time.perf_counter() - t0),
+                  "seq": self.seq - 1, "skipped": self.skipped, "frame_ms": 1e3 * (time.perf_counter() - t0),
                   "busy_s": self.busy_s, "model_s": self.model_s, "io_s": self.io_s}
         t_diag = time.perf_counter()
-        self.diag.publish(diagnostic_array(m.stamp_ns, NAME, Level.OK, "feature sent", values, FRAME_ID))
+        self.diag.publish(diagnostic_array(stamp, NAME, Level.OK, "feature sent", values, self.frame_id))
         self.io_s += time.perf_counter() - t_diag   # this diagnostics message: in the next frame's io_s
+        return True

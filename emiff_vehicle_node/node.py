@@ -1,10 +1,14 @@
-"""emiff_vehicle_node: vehicle camera + pose and /infrastructure/emiff/feature -> /vehicle/emiff/detections.
+"""emiff_vehicle_node: vehicle camera + localization and the infrastructure feature -> detections.
 
-A thin rclpy shell (STYLE.md §9) around core.py and pairing.py. Two callback groups on a 2-thread executor:
-`io` (subscriptions, the pairing timer: short) and `compute` (the model), so features keep arriving and
-wait_ms deadlines are kept while a frame runs; frames leave the pairing in order and the compute callback
-runs them in that order: exactly one detections message per vehicle frame, stamp = vehicle image stamp.
+A thin rclpy shell around assemble.py (image + latest camera_info + vehicle pose looked up at the image
+stamp + static camera mounting), pairing.py (which feature goes with which frame) and core.py (the model).
+Two callback groups on a 2-thread executor: `io` (subscriptions, the pairing timer: short) and `compute`
+(the model), so features keep arriving and wait_ms deadlines are kept while a frame runs; frames leave the
+pairing in order and the compute callback runs them in that order: one detections message per frame.
 A bad feature costs one error line and is dropped; its frame then runs vehicle-only.
+
+Topic names are relative (docs/nodes.md): `-r __ns:=/car3` moves them all, `-r name:=other` remaps one.
+Parameters: the PARAMS table (msg_codec/params.py checks them; runtime changes where marked).
 """
 from __future__ import annotations
 
@@ -20,63 +24,119 @@ from visualization_msgs.msg import MarkerArray
 
 from emiff_core.model.detections import Detections
 from emiff_vehicle_node import core
+from emiff_vehicle_node.assemble import FrameAssembler
 from emiff_vehicle_node.pairing import Pairing
 from msg_codec.camera import camera_info_arrays, pose_to_T, stamp_to_ns
 from msg_codec.diagnostics import Level, diagnostic_array
 from msg_codec.errors import CodecError
 from msg_codec.feature_frame import msg_to_frame_bytes
 from msg_codec.markers import boxes_to_marker_array
-from msg_codec.sync import ExactTimeSync
-from msg_codec.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_SUB
+from msg_codec.params import Param, ParamError, above, at_least, declare, watch
+from msg_codec.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_QOS
 
 NAME = "emiff_vehicle_node"
-FRAME_ID = "vehicle_lidar"
 # Pairing deadline check. Always on: cancelling a timer from a callback races with the multi-threaded
 # executor's wait ("timer is canceled" RCLError); an idle tick costs microseconds.
 TIMER_S = 0.01
-PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "max_age_ms": 200.0, "wait_ms": 300.0, "threads": 0,
-          "sync_queue": 10, "image_topic": "/vehicle/camera/image/compressed",
-          "camera_info_topic": "/vehicle/camera/camera_info", "camera_pose_topic": "/vehicle/camera/pose",
-          "pose_topic": "/vehicle/pose", "feature_topic": "/infrastructure/emiff/feature",
-          "detections_topic": "/vehicle/emiff/detections", "diagnostics_topic": "/diagnostics"}
+TOPICS = {"image": "vehicle/camera/image/compressed", "info": "vehicle/camera/camera_info",
+          "cam_pose": "vehicle/camera/pose", "pose": "vehicle/pose", "feature": "infrastructure/emiff/feature",
+          "detections": "vehicle/emiff/detections", "diagnostics": "/diagnostics"}
+PARAMS = (
+    Param("checkpoint", "", "checkpoint file; '' = the shipped lite checkpoint"),
+    Param("preset", "", "'' = the checkpoint's; otherwise must equal it"),
+    Param("device", "cpu", "torch device: cpu, cuda, cuda:1"),
+    Param("threads", 0, "torch intra-op threads, 0 = torch's default", at_least(0)),
+    Param("max_age_ms", 200.0, "a feature serves a frame when |stamp difference| <= this", at_least(0.0), True),
+    Param("wait_ms", 300.0, "how long a frame waits for a feature no earlier frame used", at_least(0.0), True),
+    Param("max_pose_gap_ms", 250.0, "vehicle poses around an image stamp may be this far apart", above(0.0), True),
+    Param("pose_wait_ms", 200.0, "how long an image waits for a vehicle pose at or after its stamp", at_least(0.0), True),
+    Param("pose_buffer", 400, "vehicle poses kept (400 = 4 s at 100 Hz)", at_least(2)),
+    Param("sensor_qos", "best_effort", "camera and pose subscriptions: best_effort matches every publisher",
+          choices=tuple(SENSOR_QOS)),
+    Param("frame_id", "vehicle_lidar", "frame of the detections (the vehicle LiDAR frame)"),
+)
 
 
 class VehicleNode(Node):
     def __init__(self):
         super().__init__(NAME)
-        p = {k: self.declare_parameter(k, v).value for k, v in PARAMS.items()}
+        try:
+            p = declare(self, PARAMS)
+        except ParamError as e:
+            raise core.SetupError(str(e)) from None
         if p["threads"] > 0:
             import torch
             torch.set_num_threads(p["threads"])
+        self.frame_id = p["frame_id"]
         self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"])
-        self.sync = ExactTimeSync(("image", "info", "cam_pose", "pose"), queue_size=p["sync_queue"])
+        self.frames = FrameAssembler(p["pose_buffer"], p["max_pose_gap_ms"], p["pose_wait_ms"])
         self.pairing = Pairing(p["max_age_ms"], p["wait_ms"])
         self.jobs: deque = deque()
-        self.counts = {"frames_fused": 0, "frames_vehicle_only": 0, "bad_features": 0}
+        self.counts = {"frames_fused": 0, "frames_vehicle_only": 0, "bad_features": 0, "frames_skipped": 0}
         self.io_s = self.compute_s = self.model_s = 0.0   # seconds in io / compute callbacks, in the model call
         io, compute = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
-        self.det_pub = self.create_publisher(MarkerArray, p["detections_topic"], DETECTIONS)
-        self.diag = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], DIAGNOSTICS)
+        self.det_pub = self.create_publisher(MarkerArray, TOPICS["detections"], DETECTIONS)
+        self.diag = self.create_publisher(DiagnosticArray, TOPICS["diagnostics"], DIAGNOSTICS)
         self.kick = self.create_guard_condition(self.on_compute, compute)
         self.create_timer(TIMER_S, self.release, io)
-        self.create_subscription(CompressedImage, p["feature_topic"], self.on_feature, FEATURE, callback_group=io)
-        for key, cls, topic in (("info", CameraInfo, p["camera_info_topic"]), ("cam_pose", PoseStamped, p["camera_pose_topic"]),
-                                ("pose", PoseStamped, p["pose_topic"]), ("image", CompressedImage, p["image_topic"])):
-            self.create_subscription(cls, topic, lambda msg, key=key: self.on_input(key, msg), SENSOR_SUB,
+        self.create_subscription(CompressedImage, TOPICS["feature"], self.on_feature, FEATURE, callback_group=io)
+        sensor = SENSOR_QOS[p["sensor_qos"]]
+        for key, cls, cb in (("pose", PoseStamped, self.on_pose), ("cam_pose", PoseStamped, self.on_camera_pose),
+                             ("info", CameraInfo, self.on_info), ("image", CompressedImage, self.on_image)):
+            self.create_subscription(cls, TOPICS[key], lambda msg, cb=cb: self._timed(cb, msg), sensor,
                                      callback_group=io)
-        self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} on {p['device']}, "
-                               f"max_age_ms {p['max_age_ms']} wait_ms {p['wait_ms']}; -> {p['detections_topic']}")
+        watch(self, PARAMS, self.apply_param)
+        self.get_logger().info(
+            f"ready: preset {self.cfg.preset} variant {self.cfg.variant} on {p['device']}, max_age_ms "
+            f"{p['max_age_ms']} wait_ms {p['wait_ms']} max_pose_gap_ms {p['max_pose_gap_ms']}, sensor_qos "
+            f"{p['sensor_qos']}; {self.resolve_topic_name(TOPICS['image'])} -> "
+            f"{self.resolve_topic_name(TOPICS['detections'])}")
 
-    def on_input(self, key: str, msg) -> None:
+    def apply_param(self, name: str, value) -> None:
+        """Runtime changes of the parameters marked runtime in PARAMS (each a plain attribute store)."""
+        if name == "max_age_ms":
+            self.pairing.max_age_ns = int(value * 1e6)
+        elif name == "wait_ms":
+            self.pairing.wait_ns = int(value * 1e6)
+        elif name == "max_pose_gap_ms":
+            self.frames.set_max_pose_gap_ms(value)
+        elif name == "pose_wait_ms":
+            self.frames.set_pose_wait_ms(value)
+
+    def _timed(self, cb, msg) -> None:
         t0 = time.perf_counter()
-        done = self.sync.add(key, stamp_to_ns(msg.header.stamp), msg)
-        for stamp, had in self.sync.last_dropped:
-            self.get_logger().warning(f"dropped incomplete vehicle frame at stamp {stamp} (had {', '.join(had)}; "
-                                      f"{self.sync.dropped} dropped so far)")
-        if done is not None:
-            self.pairing.add_frame(done, done.stamp_ns, time.monotonic_ns())
-            self.release()
+        try:
+            cb(msg)
+        except CodecError as e:  # a malformed pose or camera_info: one line, the node stays up
+            self.get_logger().error(f"{type(msg).__name__} at stamp {stamp_to_ns(msg.header.stamp)} dropped: {e}")
+        self.assemble()
         self.io_s += time.perf_counter() - t0
+
+    def on_pose(self, msg: PoseStamped) -> None:
+        self.frames.add_pose(stamp_to_ns(msg.header.stamp), pose_to_T(msg))
+
+    def on_camera_pose(self, msg: PoseStamped) -> None:
+        self.frames.add_camera_pose(stamp_to_ns(msg.header.stamp), pose_to_T(msg))
+
+    def on_info(self, msg: CameraInfo) -> None:
+        self.frames.set_info(camera_info_arrays(msg)[0])
+
+    def on_image(self, msg: CompressedImage) -> None:
+        self.frames.add_image(stamp_to_ns(msg.header.stamp), bytes(msg.data), time.monotonic_ns())
+
+    def assemble(self) -> None:
+        """Frames whose pose is known go to the pairing; frames that cannot be completed are logged once."""
+        if not self.frames.waiting():
+            return
+        done, skipped = self.frames.ready(time.monotonic_ns())
+        for s in skipped:
+            self.counts["frames_skipped"] += 1
+            self.get_logger().warning(f"vehicle frame at stamp {s.stamp_ns} skipped: {s.reason} "
+                                      f"({self.counts['frames_skipped']} skipped so far)")
+        for frame in done:
+            self.pairing.add_frame(frame, frame.stamp_ns, time.monotonic_ns())
+        if done:
+            self.release()
 
     def on_feature(self, msg: CompressedImage) -> None:
         t0 = time.perf_counter()
@@ -94,6 +154,7 @@ class VehicleNode(Node):
 
     def release(self) -> None:
         """Move decided frames to the compute queue (io group: from the inputs and the timer)."""
+        self.assemble()
         if self.pairing.waiting():
             self.jobs.extend(self.pairing.ready(time.monotonic_ns()))
             if self.jobs:
@@ -105,28 +166,28 @@ class VehicleNode(Node):
 
     def run(self, job) -> None:
         t0 = time.perf_counter()
-        m, feature = job.frame, job.feature
+        f, feature = job.frame, job.feature
         try:
-            K, _, _, _ = camera_info_arrays(m["info"])
-            inp = core.VehicleInput(bytes(m["image"].data), K, pose_to_T(m["cam_pose"]), pose_to_T(m["pose"]), m.stamp_ns)
+            inp = core.VehicleInput(f.jpeg, f.K, f.T_world_camera, f.T_world_vehicle_lidar, f.stamp_ns)
             out = core.run_vehicle(self.cfg, self.model, inp, feature)
             dets, values = out.detections, dict(out.timings_ms)
         except (CodecError, ValueError, RuntimeError) as e:  # one bad frame: publish no boxes, stay up
-            self.get_logger().error(f"vehicle frame at stamp {m.stamp_ns} failed: {type(e).__name__}: {e}")
+            self.get_logger().error(f"vehicle frame at stamp {f.stamp_ns} failed: {type(e).__name__}: {e}")
             dets, values, feature = Detections.empty(), {"error": f"{type(e).__name__}: {e}"}, None
-        self.det_pub.publish(boxes_to_marker_array(dets.boxes, dets.scores, m.stamp_ns, FRAME_ID, ns="car"))
+        self.det_pub.publish(boxes_to_marker_array(dets.boxes, dets.scores, f.stamp_ns, self.frame_id, ns="car"))
         fused = feature is not None
         self.compute_s += time.perf_counter() - t0
         self.counts["frames_fused" if fused else "frames_vehicle_only"] += 1
         self.model_s += values.get("model_ms", 0.0) / 1e3
         values.update(fused=int(fused), reason=job.reason, waited_ms=job.waited_ns / 1e6, boxes=len(dets),
+                      pose=f.pose_status, pose_gap_ms=f.pose_gap_ns / 1e6,
                       feature_stamp_ns=feature.stamp_ns if fused else -1,
-                      feature_age_ms=(m.stamp_ns - feature.stamp_ns) / 1e6 if fused else -1.0,
+                      feature_age_ms=(f.stamp_ns - feature.stamp_ns) / 1e6 if fused else -1.0,
                       feature_payload_bytes=feature.payload_bytes if fused else 0,
-                      feature_frame_bytes=feature.frame_bytes if fused else 0, dropped=self.sync.dropped,
+                      feature_frame_bytes=feature.frame_bytes if fused else 0,
                       frame_ms=1e3 * (time.perf_counter() - t0), io_s=self.io_s, compute_s=self.compute_s,
                       model_s=self.model_s, **self.counts)
         t_diag = time.perf_counter()
-        self.diag.publish(diagnostic_array(m.stamp_ns, NAME, Level.OK if fused else Level.WARN,
-                                           "fused" if fused else "vehicle-only", values, FRAME_ID))
+        self.diag.publish(diagnostic_array(f.stamp_ns, NAME, Level.OK if fused else Level.WARN,
+                                           "fused" if fused else "vehicle-only", values, self.frame_id))
         self.io_s += time.perf_counter() - t_diag   # this diagnostics message: in the next frame's io_s

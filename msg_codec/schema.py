@@ -41,18 +41,25 @@ def _split_name(type_name: str) -> tuple[str, str]:
     return m.group(1), m.group(2)
 
 
+# Definitions of types whose package is not on PyPI but whose messages the project writes (msg_codec/tf.py):
+# tf2_msgs/msg/TFMessage as released in ros2/geometry2 (one field).
+NOT_ON_PYPI = {("tf2_msgs", "TFMessage"): "geometry_msgs/TransformStamped[] transforms\n"}
+
+
 @lru_cache(maxsize=None)
 def msg_text(pkg: str, name: str) -> str:
-    """The .msg definition of pkg/Type as shipped."""
+    """The .msg definition of pkg/Type as shipped (or from NOT_ON_PYPI)."""
     for share in _share_dirs():
         path = share / pkg / "msg" / f"{name}.msg"
         if path.is_file():
             return path.read_text(encoding="utf-8")
+    if (pkg, name) in NOT_ON_PYPI:
+        return NOT_ON_PYPI[(pkg, name)]
     raise SchemaError(f"no {pkg}/msg/{name}.msg under {[str(d) for d in _share_dirs()]}")
 
 
 def _has_msg(pkg: str, name: str) -> bool:
-    return any((share / pkg / "msg" / f"{name}.msg").is_file() for share in _share_dirs())
+    return (pkg, name) in NOT_ON_PYPI or any((share / pkg / "msg" / f"{name}.msg").is_file() for share in _share_dirs())
 
 
 def dependencies(pkg: str, text: str) -> list[tuple[str, str]]:

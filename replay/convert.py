@@ -41,6 +41,7 @@ INFRA_CAMERA_FRAME = "infrastructure_camera"
 VEHICLE_LIDAR_FRAME = "vehicle_lidar"
 WORLD_FRAME = "world"
 
+TF_TYPE = "tf2_msgs/msg/TFMessage"       # /tf and /tf_static (msg_codec/tf.py)
 METADATA_CONVERT = "emiff.convert"
 METADATA_PAIRS = "emiff.pairs"
 
@@ -57,7 +58,11 @@ def _image_msg(path: Path, stamp_ns: int, frame_id: str):
 
 
 def pair_messages(pair) -> list[tuple[str, int, object]]:
-    """One PairSample -> [(topic, stamp_ns, rclpy message)] sorted by stamp (stable: vehicle side first at ties)."""
+    """One PairSample -> [(topic, stamp_ns, rclpy message)] sorted by stamp (stable: vehicle side first at ties).
+
+    At one stamp the image comes last, after the poses and camera_info, as a camera driver and a
+    localization source running ahead of it would deliver them: the nodes take the image as the trigger
+    and use the latest camera_info and pose (docs/nodes.md)."""
     from msg_codec.camera import camera_info_msg, pose_msg
     from msg_codec.markers import boxes_to_marker_array
     v_ns = int(pair.vehicle_stamp_us) * 1000
@@ -65,16 +70,25 @@ def pair_messages(pair) -> list[tuple[str, int, object]]:
     vc, ic = pair.vehicle_cam, pair.infra_cam
     boxes = np.asarray(pair.gt_boxes, dtype=np.float64).reshape(-1, 7)  # (N, 7) vehicle_lidar
     out = [
-        (VEHICLE_IMAGE, v_ns, _image_msg(Path(pair.vehicle_image), v_ns, VEHICLE_CAMERA_FRAME)),
-        (VEHICLE_INFO, v_ns, camera_info_msg(vc.K, vc.D, vc.width, vc.height, v_ns, VEHICLE_CAMERA_FRAME)),
-        (VEHICLE_CAM_POSE, v_ns, pose_msg(vc.T_world_cam, v_ns, WORLD_FRAME)),
         (VEHICLE_POSE, v_ns, pose_msg(pair.T_world_vehicle_lidar, v_ns, WORLD_FRAME)),
+        (VEHICLE_CAM_POSE, v_ns, pose_msg(vc.T_world_cam, v_ns, WORLD_FRAME)),
+        (VEHICLE_INFO, v_ns, camera_info_msg(vc.K, vc.D, vc.width, vc.height, v_ns, VEHICLE_CAMERA_FRAME)),
         (GT_BOXES, v_ns, boxes_to_marker_array(boxes, np.ones(len(boxes)), v_ns, VEHICLE_LIDAR_FRAME, ns="car")),
-        (INFRA_IMAGE, i_ns, _image_msg(Path(pair.infra_image), i_ns, INFRA_CAMERA_FRAME)),
-        (INFRA_INFO, i_ns, camera_info_msg(ic.K, ic.D, ic.width, ic.height, i_ns, INFRA_CAMERA_FRAME)),
+        (VEHICLE_IMAGE, v_ns, _image_msg(Path(pair.vehicle_image), v_ns, VEHICLE_CAMERA_FRAME)),
         (INFRA_CAM_POSE, i_ns, pose_msg(ic.T_world_cam, i_ns, WORLD_FRAME)),
+        (INFRA_INFO, i_ns, camera_info_msg(ic.K, ic.D, ic.width, ic.height, i_ns, INFRA_CAMERA_FRAME)),
+        (INFRA_IMAGE, i_ns, _image_msg(Path(pair.infra_image), i_ns, INFRA_CAMERA_FRAME)),
     ]
     return sorted(out, key=lambda m: m[1])
+
+
+def register_tf(writer):
+    """/tf and /tf_static channels (with the QoS tf2 offers them with) and the pose -> TF tracker."""
+    from msg_codec.qos import TF, TF_STATIC, offered_qos_text
+    from msg_codec.tf import TF_STATIC_TOPIC, TF_TOPIC, TfFromPoses
+    writer.channel(TF_STATIC_TOPIC, TF_TYPE, offered_qos_text([TF_STATIC]))
+    writer.channel(TF_TOPIC, TF_TYPE, offered_qos_text([TF]))
+    return TfFromPoses()
 
 
 def pairs_metadata(pairs) -> dict[str, str]:
@@ -96,11 +110,14 @@ def convert(root: str | Path, out: str | Path, split: str = "all", split_file: s
     args = {"root": str(Path(root).resolve()), "split": split, "split_file": str(split_file or ""),
             "async_k": str(async_k), "limit": "" if limit is None else str(limit)}
     with McapWriter(out, library="emiff convert") as writer:
+        tf = register_tf(writer)
         with Progress(len(pairs), "convert", stream=sys.stderr if progress else _NullStream()) as bar:
             for index, pair in enumerate(pairs):
                 for topic, stamp_ns, msg in pair_messages(pair):
                     # MCAP sequence = pair index: `emiff replay --limit` groups a pair's messages by it
                     writer.write(topic, TOPIC_TYPES[topic], serialize_message(msg), stamp_ns, stamp_ns, sequence=index)
+                    for tf_topic, tf_stamp, data in tf.add(topic, msg):
+                        writer.write(tf_topic, TF_TYPE, data, tf_stamp, tf_stamp, sequence=index)
                 bar.update()
         writer.add_metadata(METADATA_CONVERT, args)
         writer.add_metadata(METADATA_PAIRS, pairs_metadata(pairs))

@@ -103,8 +103,10 @@ class McapWriter:
         self.data_bytes: Counter[str] = Counter()   # CDR bytes per topic (before compression)
         self._closed = False
 
-    def channel(self, topic: str, type_name: str) -> int:
-        """Channel id of `topic`, registering its schema (once per type) and the channel on first use."""
+    def channel(self, topic: str, type_name: str, offered_qos: str | None = None) -> int:
+        """Channel id of `topic`, registering its schema (once per type) and the channel on first use, with
+        the publishers' QoS as rosbag2 stores it (channel metadata `offered_qos_profiles`, msg_codec/qos.py
+        text; default: what `emiff replay` offers)."""
         known = self._channels.get(topic)
         if known is not None:
             if known[1] != type_name:
@@ -114,7 +116,11 @@ class McapWriter:
             text = self._schema_text(type_name)
             self._schemas[type_name] = self._writer.register_schema(
                 name=type_name, encoding="ros2msg", data=text.encode("utf-8"))
-        cid = self._writer.register_channel(topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name])
+        if offered_qos is None:
+            from msg_codec.qos import REPLAY_PUB, offered_qos_text
+            offered_qos = offered_qos_text([REPLAY_PUB])
+        cid = self._writer.register_channel(topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name],
+                                            metadata={"offered_qos_profiles": offered_qos})
         self._channels[topic] = (cid, type_name)
         return cid
 
@@ -181,6 +187,7 @@ class ChannelInfo:
     topic: str
     type_name: str
     count: int
+    offered_qos: str | None = None     # channel metadata `offered_qos_profiles` (rosbag2's YAML), if any
 
 
 def _open(path: str | os.PathLike):
@@ -198,6 +205,9 @@ class McapSummary:
 
     def topic_types(self) -> dict[str, str]:
         return {c.topic: c.type_name for c in self.channels}
+
+    def offered_qos(self) -> dict[str, str | None]:
+        return {c.topic: c.offered_qos for c in self.channels}
 
 
 def read_summary(path: str | os.PathLike) -> McapSummary:
@@ -217,7 +227,8 @@ def read_summary(path: str | os.PathLike) -> McapSummary:
         if ch.message_encoding != "cdr" or schema is None or schema.encoding != "ros2msg":
             raise McapIOError(f"{path}: channel {ch.topic} is {ch.message_encoding}/"
                               f"{schema.encoding if schema else 'no schema'}, expected cdr/ros2msg")
-        channels.append(ChannelInfo(ch.topic, schema.name, int(stats.channel_message_counts.get(cid, 0))))
+        channels.append(ChannelInfo(ch.topic, schema.name, int(stats.channel_message_counts.get(cid, 0)),
+                                    (ch.metadata or {}).get("offered_qos_profiles")))
     return McapSummary(channels, int(stats.message_start_time), int(stats.message_end_time))
 
 

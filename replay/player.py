@@ -2,7 +2,11 @@
 
 Messages go out as the raw CDR bytes of the file (publisher.publish(bytes), spec/ros2_from_pypi.md §6),
 in file order (the converter's order: pairs in data_info order, each pair sorted by log time), at
-log-time spacing divided by --rate. Publishers are RELIABLE (msg_codec/qos.py), and before the first
+log-time spacing divided by --rate. Each topic is published with the QoS its recording says the original
+publisher offered (channel metadata `offered_qos_profiles`, as rosbag2 stores it; RELIABLE when absent),
+unless --qos overrides it; topics whose message package is not installed (tf2_msgs is not on PyPI) are
+left out with one line. --namespace NS puts every topic under NS; --pose-rate/--pose-offset-ms replace the
+vehicle pose by a resampled localization stream (replay/pose_resample.py). Before the first
 message the player waits (up to --wait-subscribers) until every publisher has a matched reader (or as many
 as --readers TOPIC=N asks, e.g. a node and a recorder on one topic), so no frame is lost to discovery.
 --lock-step TOPIC waits after each vehicle image for the response with that image's stamp (the vehicle
@@ -20,10 +24,11 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
-from replay.convert import VEHICLE_IMAGE
+from replay.convert import VEHICLE_IMAGE, VEHICLE_POSE
 from replay.mcap_io import McapIOError, RawMessage, iter_raw, message_stamp_ns, msg_class, read_summary
 
 DEFAULT_LOCK_TYPE = "visualization_msgs/msg/MarkerArray"
+QOS_CHOICES = ("recorded", "reliable", "best_effort", "transient_local")
 _LOOP_GAP_NS = 100_000_000  # gap between passes when the file has < 2 vehicle frames (DAIR-V2X: 10 Hz)
 
 
@@ -41,6 +46,10 @@ class PlayOptions:
     topics: list[str] | None = None
     restamp: bool = False
     min_readers: dict[str, int] = field(default_factory=dict)   # topic -> readers to wait for (else 1)
+    qos: dict[str, str] = field(default_factory=dict)   # topic ('' = every topic) -> profile name (QOS_CHOICES)
+    namespace: str = ""
+    pose_rate_hz: float | None = None
+    pose_offset_ms: float = 0.0
 
 
 @dataclass
@@ -142,7 +151,7 @@ class Player:
     def __init__(self, node, path: str, opts: PlayOptions, stop: threading.Event):
         from replay.convert import METADATA_PAIRS
         from replay.mcap_io import read_metadata
-        from msg_codec.qos import CLOCK, REPLAY_PUB
+        from msg_codec.qos import CLOCK
         self.node, self.path, self.opts, self.stop = node, path, opts, stop
         self.summary = read_summary(path)
         types = self.summary.topic_types()
@@ -153,11 +162,13 @@ class Player:
                  if t not in types or (opts.topics is not None and t not in opts.topics)]
         if extra:
             raise McapIOError(f"--readers {', '.join(extra)}: not a topic this replay publishes from {path}")
-        self.topics = [t for t in types if opts.topics is None or t in opts.topics]
+        self.topics = self._playable(types, opts.topics)
         pairs_meta = read_metadata(path).get(METADATA_PAIRS)
         self.grouped = pairs_meta is not None  # converter file: sequence = pair index
         self.vehicle_stamps = _vehicle_stamps(pairs_meta, path)
-        self.pubs = {t: node.create_publisher(msg_class(types[t]), t, REPLAY_PUB) for t in self.topics}
+        self.qos = {t: self._qos_of(t, self.summary.offered_qos().get(t)) for t in self.topics}
+        self.pubs = {t: node.create_publisher(msg_class(types[t]), opts.namespace + t, self.qos[t]) for t in self.topics}
+        self.poses = self._resampled_poses()
         self.restampers = {t: _Restamper(types[t]) for t in self.topics} if opts.restamp else {}
         self.clock_pub = None
         if opts.clock:
@@ -166,15 +177,58 @@ class Player:
         self.lock = _LockStep(node, opts.lock_step, opts.lock_type) if opts.lock_step else None
         self.stats = PlayStats()
 
+    def _playable(self, types: dict[str, str], wanted: list[str] | None) -> list[str]:
+        """The file's topics (or those asked for) whose message class imports; the others named once."""
+        out, left_out = [], []
+        for t in types:
+            if wanted is not None and t not in wanted:
+                continue
+            try:
+                msg_class(types[t])
+                out.append(t)
+            except McapIOError:
+                if wanted is not None:
+                    raise
+                left_out.append(f"{t} [{types[t]}]")
+        if left_out:
+            self.node.get_logger().info(f"not published (message package not installed): {', '.join(left_out)}")
+        return out
+
+    def _qos_of(self, topic: str, offered_text: str | None):
+        """--qos for this topic (or for all), else the recorded offered QoS, else RELIABLE."""
+        from msg_codec.qos import REPLAY_PUB, QosTextError, parse_offered_qos, reliable, best_effort, replay_qos
+        choice = self.opts.qos.get(topic, self.opts.qos.get("", "recorded"))
+        if choice == "reliable":
+            return reliable()
+        if choice == "best_effort":
+            return best_effort()
+        if choice == "transient_local":
+            return reliable(latched=True)
+        try:
+            return replay_qos(parse_offered_qos(offered_text or "", f"{self.path}: {topic} offered_qos_profiles"))
+        except QosTextError as e:
+            raise McapIOError(f"{e}; pass --qos {topic}=reliable to replay it anyway") from None
+
+    def _resampled_poses(self) -> list:
+        """--pose-rate: the vehicle pose stream rebuilt at that rate and offset (stamp order), else []."""
+        from replay.convert import VEHICLE_POSE
+        if self.opts.pose_rate_hz is None:
+            return []
+        if VEHICLE_POSE not in self.topics:
+            raise McapIOError(f"--pose-rate: {self.path} has no {VEHICLE_POSE} to resample (or it is not replayed)")
+        from replay.pose_resample import resample
+        return resample([(m.log_time_ns, m.data) for m in iter_raw(self.path, [VEHICLE_POSE])],
+                        self.opts.pose_rate_hz, self.opts.pose_offset_ms)
+
     def wait_for_subscribers(self) -> None:
         """Until every publisher has a matched reader, and the lock-step reader a matched writer (or the
         timeout): nothing lost to discovery."""
         deadline = time.monotonic() + self.opts.wait_subscribers_s
-        pubs = list(self.pubs.values()) + ([self.clock_pub] if self.clock_pub else [])
+        pubs = list(self.pubs.items()) + ([("/clock", self.clock_pub)] if self.clock_pub else [])
 
         def lonely() -> list[str]:
-            out = [f"{p.topic_name} ({p.get_subscription_count()}/{self.opts.min_readers.get(p.topic_name, 1)} readers)"
-                   for p in pubs if p.get_subscription_count() < self.opts.min_readers.get(p.topic_name, 1)]
+            out = [f"{p.topic_name} ({p.get_subscription_count()}/{self.opts.min_readers.get(t, 1)} readers)"
+                   for t, p in pubs if p.get_subscription_count() < self.opts.min_readers.get(t, 1)]
             if self.lock is not None and self.lock.sub.get_publisher_count() == 0:
                 out.append(f"{self.opts.lock_step} (lock-step, no publisher)")
             return out
@@ -220,6 +274,7 @@ class Player:
         remaining = None if self.opts.limit is None else self.opts.limit - self.stats.vehicle_frames
         last_clock = None
         awaited = None  # (stamp sent, RawMessage) of the vehicle image whose response is due once its frame is out
+        pose_i = 0      # next resampled pose (--pose-rate)
         for msg in iter_raw(self.path, self.topics):
             if self.stop.is_set():
                 break
@@ -241,6 +296,10 @@ class Player:
             if self.clock_pub is not None and t_log != last_clock:
                 self._publish_clock(t_log)
                 last_clock = t_log
+            if self.poses:
+                pose_i = self._publish_poses(pose_i, msg.log_time_ns, offset_ns)
+                if msg.topic == VEHICLE_POSE:
+                    continue
             sent_stamp = self._publish(msg)
             if msg.topic == VEHICLE_IMAGE:
                 self.stats.vehicle_frames += 1
@@ -249,6 +308,18 @@ class Player:
         if awaited is not None and not self.stop.is_set():
             t0_wall += self._lock_wait(awaited[0])
         return t0_wall
+
+    def _publish_poses(self, i: int, log_time_ns: int, offset_ns: int) -> int:
+        """Resampled poses up to one period past this message's log time (so an image always has a pose on
+        both sides when it goes out); returns the index of the next one."""
+        lead = int(1e9 / self.opts.pose_rate_hz)
+        pub = self.pubs[VEHICLE_POSE]
+        while i < len(self.poses) and self.poses[i].stamp_ns <= log_time_ns + lead:
+            data = self.poses[i].data if not offset_ns else restamp_cdr(self.poses[i].data, self.poses[i].stamp_ns + offset_ns)
+            pub.publish(data)
+            self.stats.published[VEHICLE_POSE] += 1
+            i += 1
+        return i
 
     def _frame_done(self, image: RawMessage, msg: RawMessage) -> bool:
         """Lock-step waits once the vehicle frame is out: its camera_info and poses follow the image at the
@@ -321,6 +392,14 @@ def _parser() -> argparse.ArgumentParser:
                    help="wait for N matched readers on TOPIC before starting, not 1 (repeatable)")
     p.add_argument("--topics", nargs="+", default=None, help="only these topics")
     p.add_argument("--restamp", action="store_true", help="header.stamp := publish wall time (latency benchmarks)")
+    p.add_argument("--qos", action="append", default=[], metavar="[TOPIC=]PROFILE",
+                   help=f"publisher QoS instead of the recorded one: {', '.join(QOS_CHOICES)} (repeatable; "
+                        "without TOPIC= for every topic)")
+    p.add_argument("--namespace", default="", help="publish every topic under this namespace, e.g. /rsu7")
+    p.add_argument("--pose-rate", type=float, default=None, metavar="HZ",
+                   help=f"replace {VEHICLE_POSE} by poses resampled at HZ (a localization stream)")
+    p.add_argument("--pose-offset-ms", type=float, default=0.0,
+                   help="with --pose-rate: the resampled stamps start this far after each scene's first image")
     return p
 
 
@@ -331,10 +410,31 @@ def _options(a: argparse.Namespace) -> PlayOptions:
                             ("--wait-subscribers", a.wait_subscribers, a.wait_subscribers >= 0)):
         if not ok:
             raise ValueError(f"{name} {value}: expected a positive number")
+    if a.pose_rate is not None and (a.pose_rate <= 0 or a.restamp):
+        raise ValueError(f"--pose-rate {a.pose_rate}: expected a positive rate in Hz, and no --restamp with it")
+    if a.namespace and not re_namespace(a.namespace):
+        raise ValueError(f"--namespace {a.namespace!r}: expected an absolute ROS namespace such as /rsu7")
     return PlayOptions(rate=a.rate, loop=a.loop, start_s=a.start, limit=a.limit, clock=a.clock,
                        lock_step=a.lock_step, lock_type=a.lock_type, lock_timeout_s=a.lock_timeout,
                        wait_subscribers_s=a.wait_subscribers, topics=a.topics, restamp=a.restamp,
-                       min_readers=parse_readers(a.readers))
+                       min_readers=parse_readers(a.readers), qos=parse_qos(a.qos), namespace=a.namespace.rstrip("/"),
+                       pose_rate_hz=a.pose_rate, pose_offset_ms=a.pose_offset_ms)
+
+
+def re_namespace(ns: str) -> bool:
+    import re
+    return re.fullmatch(r"(/[A-Za-z][A-Za-z0-9_]*)+/?", ns) is not None
+
+
+def parse_qos(items: list[str]) -> dict[str, str]:
+    """['best_effort', '/a=reliable'] -> {'': 'best_effort', '/a': 'reliable'}; a bad item -> ValueError."""
+    out: dict[str, str] = {}
+    for item in items:
+        topic, _, profile = item.rpartition("=")
+        if profile not in QOS_CHOICES or (topic and not topic.startswith("/")):
+            raise ValueError(f"--qos {item!r}: expected [TOPIC=]PROFILE with PROFILE one of {', '.join(QOS_CHOICES)}")
+        out[topic] = profile
+    return out
 
 
 def parse_readers(items: list[str]) -> dict[str, int]:

@@ -1,9 +1,13 @@
 """`emiff record TOPIC... -o OUT.mcap`: raw subscriptions written to an MCAP (ARCHITECTURE.md §4 profile).
 
 Types come from the ROS graph (the recorder waits until each topic has a publisher), schema text from
-msg_codec.schema. Subscriptions are raw (exact wire bytes, STYLE.md), with the publishers' reliability and
-durability (msg_codec/qos.py). log_time = the message's stamp (header.stamp, or the first marker's for a
-MarkerArray, read from a deserialised copy) else the receive time; publish_time = receive time.
+msg_codec.schema. Subscriptions are raw (exact wire bytes), with the publishers' reliability and
+durability (msg_codec/qos.py), and each channel stores the publishers' offered QoS as rosbag2 does
+(channel metadata `offered_qos_profiles`), so `emiff replay` (and `ros2 bag play`) offer it again.
+log_time = the message's stamp (header.stamp, or the first marker's for a MarkerArray, read from a
+deserialised copy) else the receive time; publish_time = receive time.
+TF: tf2_msgs is not on PyPI, so /tf cannot be subscribed here; when pose topics of the replay are recorded
+(and /tf is not), /tf and /tf_static are derived from them as `emiff convert` writes them (msg_codec/tf.py).
 The file is finalised on Ctrl-C/SIGTERM too: a recorder keeps what it got (OUT.partial, then rename).
 
 Library use (the demo records inputs, features, detections and GT into one MCAP):
@@ -17,6 +21,7 @@ import threading
 import time
 from collections import Counter
 
+from replay.convert import TF_TYPE
 from replay.mcap_io import McapIOError, McapWriter, exact_cdr, message_stamp_ns, msg_class
 
 # Nodes that are always present and never recorded unless named: discovery noise.
@@ -54,18 +59,25 @@ class Recorder:
 
     def __init__(self, node, writer: McapWriter, topics: list[str], discover_timeout_s: float = 10.0,
                  depth: int = 100, stop: threading.Event | None = None):
-        from msg_codec.qos import matching_subscription_qos
+        from msg_codec.qos import matching_subscription_qos, offered_qos_text
+        from msg_codec.tf import TF_TOPIC, TfFromPoses
         self.writer = writer
         self.counts: Counter[str] = Counter()
         self._lock = threading.Lock()  # a multi-threaded executor may run two callbacks at once
         self.types = discover_types(node, list(topics), discover_timeout_s, stop)
         self._subs = []
+        derive_tf = TF_TOPIC not in self.types and any(TfFromPoses.kind(t) for t in self.types)
+        self.tf = TfFromPoses() if derive_tf else None
+        if derive_tf:
+            from replay.convert import register_tf
+            register_tf(writer)
         for topic, type_name in self.types.items():
-            qos = matching_subscription_qos([i.qos_profile for i in node.get_publishers_info_by_topic(topic)], depth)
+            offered = [i.qos_profile for i in node.get_publishers_info_by_topic(topic)]
+            qos = matching_subscription_qos(offered, depth)
             cls = msg_class(type_name)
             self._subs.append(node.create_subscription(
                 cls, topic, self._callback(topic, type_name, cls), qos, raw=True))
-            writer.channel(topic, type_name)  # channel registered even if nothing arrives
+            writer.channel(topic, type_name, offered_qos_text(offered))  # registered even if nothing arrives
 
     def _callback(self, topic: str, type_name: str, cls: type):
         from rclpy.serialization import deserialize_message
@@ -78,6 +90,8 @@ class Recorder:
             with self._lock:
                 self.writer.write(topic, type_name, data, receive_ns if stamp is None else stamp, receive_ns)
                 self.counts[topic] += 1
+                for tf_topic, tf_stamp, tf_data in (self.tf.add(topic, msg) if self.tf is not None else ()):
+                    self.writer.write(tf_topic, TF_TYPE, tf_data, tf_stamp, receive_ns)
         return on_message
 
 

@@ -5,7 +5,8 @@ spec/ros2_from_pypi.md §7).
   hz TOPIC          receive rate; min/max/std of the inter-arrival times over a window
   bw TOPIC          EXACT serialised bytes per message (raw subscription: the CDR as on the wire,
                     less RTPS alignment padding, = len(serialize_message(msg))), mean/min/max and bytes/s
-  echo TOPIC        MarkerArray as a table of boxes; other types as a short field summary
+  echo TOPIC        MarkerArray as a table of boxes; DiagnosticArray as every status with every key: value;
+                    other types as a short field summary
 
 hz/bw/echo end by themselves with --count N or --duration S and then print one `... summary:` line.
 """
@@ -171,11 +172,27 @@ def _box_table(msg) -> list[str]:
     return lines
 
 
+_LEVELS = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
+
+
+def _diagnostics_lines(msg) -> list[str]:
+    """A DiagnosticArray: its stamp, then per status its name, level, message, hardware id and every key: value."""
+    lines = [f"stamp {int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)} ns, "
+             f"{len(msg.status)} status"]
+    for s in msg.status:
+        level = s.level[0] if isinstance(s.level, (bytes, bytearray)) else int(s.level)
+        lines.append(f"{s.name}: {_LEVELS.get(level, level)} {s.message!r} hardware_id {s.hardware_id!r}")
+        lines += [f"  {kv.key}: {kv.value}" for kv in s.values]
+    return lines
+
+
 class _Echo(_Tool):
     def handle(self, msg, _t: float) -> None:
         from msg_codec.errors import CodecError
         lines = [f"--- {self.topic} [{self.type_name}] #{self.received}"]
-        if self.type_name == "visualization_msgs/msg/MarkerArray":
+        if self.type_name == "diagnostic_msgs/msg/DiagnosticArray":
+            lines += _diagnostics_lines(msg)
+        elif self.type_name == "visualization_msgs/msg/MarkerArray":
             try:
                 lines += _box_table(msg)
             except CodecError as e:  # not our box encoding: show the fields instead

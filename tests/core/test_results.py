@@ -152,6 +152,16 @@ def test_cli_mcap_source_writes_then_scores(dair, tmp_path, monkeypatch, capsys)
     monkeypatch.setattr(replay.record_results, "mcap_to_results", mcap_to_results)
     out = tmp_path / "from_mcap"
     rc = eval_cmd.main(["--mcap", "rec.mcap", "--out", str(out), "--data", str(dair.root), "--split", "all", "--json"])
-    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    printed = capsys.readouterr().out.strip().splitlines()
+    res = json.loads(printed[-1])
     assert rc == 0 and calls == [(eval_cmd.Path("rec.mcap"), out)]
     assert res["bev"]["0.5"]["overall"] == 66.67 and not math.isnan(res["ab_bytes"])
+    # only the recorded frames are scored; the split frame that was never recorded is counted, not scored
+    assert res["frames"] == 2 and res["absent"] == 1
+    assert "2 recorded frames of split 'all' scored; 1 split frames are not in the recording" in "\n".join(printed)
+
+
+def test_result_files_are_world_readable(tmp_path):
+    import stat
+    path = write_results(tmp_path, "000123", np.zeros((0, 7)), np.zeros(0), 0)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644

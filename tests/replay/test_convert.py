@@ -95,7 +95,9 @@ def test_mcap_decodes_independently_to_the_dataset(source, request, tmp_path, ca
     assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
     assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
     assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
-    assert {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()} == conv.TOPIC_TYPES
+    tf = {"/tf": conv.TF_TYPE, "/tf_static": conv.TF_TYPE}
+    assert {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()} == {**conv.TOPIC_TYPES, **tf}
+    rows = [r for r in rows if r[1].topic not in tf]   # TF: tests/replay/test_qos_tf.py
     assert len(rows) == 8 * len(pairs)
 
     by_pair = defaultdict(dict)  # pair index -> topic -> decoded
@@ -139,7 +141,7 @@ def test_split_limit_and_async_are_applied(dair, tmp_path):
     assert conv.main([str(dair), str(out), "--async-k", "1", "--limit", "1", "--no-progress"]) == 0
     pair = load_pairs(dair, async_k=1, limit=1)[0]
     rows, _, meta = decode_all(out)
-    assert len(rows) == 8
+    assert len([r for r in rows if not r[1].topic.startswith("/tf")]) == 8
     assert json.loads(meta[conv.METADATA_PAIRS]["pairs"])[0][1:3] == [pair.vehicle_id, pair.infra_id]
     img = next(msg for _, c, _, msg in rows if c.topic == conv.INFRA_IMAGE)
     assert bytes(img.data) == Path(pair.infra_image).read_bytes()

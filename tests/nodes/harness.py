@@ -43,7 +43,8 @@ def pairs_of(mcap: Path) -> list[list]:
 
 
 class Bus:
-    def __init__(self, env: dict[str, str], mcap: Path | None = None):
+    def __init__(self, env: dict[str, str], mcap: Path | None = None, pub_qos=None):
+        """pub_qos: the QoS of the replay-topic publishers (default: what `emiff replay` offers)."""
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
@@ -58,7 +59,7 @@ class Bus:
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx, domain_id=int(env["ROS_DOMAIN_ID"]), signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("test_bus", context=self.ctx)
-        self.pubs = {t: self.node.create_publisher(msg_class(ty), t, REPLAY_PUB) for t, ty in TOPIC_TYPES.items()}
+        self.pubs = {t: self.node.create_publisher(msg_class(ty), t, pub_qos or REPLAY_PUB) for t, ty in TOPIC_TYPES.items()}
         self.feature_pub = self.node.create_publisher(CompressedImage, FEATURE, FEAT_QOS)
         self.cond = threading.Condition()
         self.got: dict[str, list[Received]] = defaultdict(list)
@@ -150,11 +151,11 @@ def vehicle_diag(r: Received) -> dict[str, str]:
     return diagnostic_values(r.msg, "emiff_vehicle_node")
 
 
-def start_node(kind: str, env: dict[str, str], log: Path, params: dict) -> subprocess.Popen:
-    """`python -m emiff_{kind}_node --ros-args -p k:=v ...`, stdout+stderr to `log`, its own session."""
+def start_node(kind: str, env: dict[str, str], log: Path, params: dict, ros_args: tuple[str, ...] = ()) -> subprocess.Popen:
+    """`python -m emiff_{kind}_node --ros-args [ros_args] -p k:=v ...`, stdout+stderr to `log`, its own session."""
     args = [a for k, v in params.items() for a in ("-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}")]
     with open(log, "ab") as out:
-        return subprocess.Popen([sys.executable, "-m", f"emiff_{kind}_node", "--ros-args", *args], env=env,
+        return subprocess.Popen([sys.executable, "-m", f"emiff_{kind}_node", "--ros-args", *ros_args, *args], env=env,
                                 cwd=REPO, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
 
 

@@ -56,12 +56,12 @@ def resample(messages: list[tuple[int, bytes]], rate_hz: float, offset_ms: float
     decoded = [deserialize_message(d, PoseStamped) for _, d in msgs]
     frame_id = decoded[0].header.frame_id
     stamps, poses = [s for s, _ in msgs], [pose_to_T(m) for m in decoded]
-    period, offset = 1e9 / rate_hz, offset_ms * 1e6
+    period, offset = int(round(1e9 / rate_hz)), int(round(offset_ms * 1e6))   # integer ns: stamps are ~1.6e18
     out = []
     for i, j in _segments(stamps):
         a, b = stamps[i], stamps[j - 1]
         k = math.ceil((-period - offset) / period)          # the first grid stamp at or after a - period
-        while (s := int(round(a + offset + k * period))) <= b + period:
+        while (s := a + offset + k * period) <= b + period:
             T = _pose_at(stamps[i:j], poses[i:j], s)
             out.append(ResampledPose(s, serialize_message(pose_msg(T, s, frame_id))))
             k += 1

@@ -84,7 +84,8 @@ def test_best_effort_driver_drives_both_nodes_and_the_recording_replays_fused(ro
         meta = _channels(rec_path)
         (img_qos,) = parse_offered_qos(meta[VEHICLE_IMAGE]["offered_qos_profiles"])
         (feat_qos,) = parse_offered_qos(meta[FEATURE]["offered_qos_profiles"])
-        assert (img_qos.reliability.name, img_qos.depth) == ("BEST_EFFORT", 5)
+        # (discovery carries reliability and durability, not the history depth: rosbag2 records depth 0 too)
+        assert (img_qos.reliability.name, img_qos.durability.name) == ("BEST_EFFORT", "VOLATILE")
         assert (feat_qos.reliability.name, feat_qos.durability.name) == ("RELIABLE", "TRANSIENT_LOCAL")
         tf = _decoded(rec_path, "/tf")
         poses = {t.header.stamp.sec * 10**9 + t.header.stamp.nanosec: t for m in tf for t in m.transforms}

@@ -7,6 +7,10 @@
   camera         CameraInfo, PoseStamped, builtin_interfaces/Time <-> numpy / integer ns
   diagnostics    diagnostic_msgs/DiagnosticArray for the nodes
   schema         ros2msg schema text for MCAP channels
+  qos            the project's QoS profiles and rosbag2's offered_qos_profiles text
+  pose_buffer    bounded stamp-ordered poses, lookup with interpolation
+  tf             tf2_msgs/TFMessage CDR for recordings (tf2_msgs is not on PyPI)
+  params         node parameter tables: declare, check, runtime changes
   errors         CodecError and its subclasses
 
 The ROS-message modules are imported lazily (PEP 562), so decoding a frame needs numpy and zstandard only.

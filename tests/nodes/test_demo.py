@@ -41,8 +41,13 @@ def test_demo_json_mcap_and_pictures(ros_domain, tiny_set, tmp_path):
     by_topic: dict[str, list] = {}
     for _, channel, _, msg in decoded:
         by_topic.setdefault(channel.topic, []).append(msg)
-    want = set(TOPIC_TYPES) | {"/infrastructure/emiff/feature", "/vehicle/emiff/detections", "/diagnostics"}
+    want = set(TOPIC_TYPES) | {"/infrastructure/emiff/feature", "/vehicle/emiff/detections", "/diagnostics",
+                                "/tf", "/tf_static"}
     assert set(by_topic) == want
+    with open(mcap, "rb") as f:   # each channel keeps the QoS its publisher offered (rosbag2's channel metadata)
+        offered = {c.topic: c.metadata["offered_qos_profiles"] for c in make_reader(f).get_summary().channels.values()}
+    assert "durability: transient_local" in offered["/infrastructure/emiff/feature"]
+    assert "reliability: reliable" in offered["/vehicle/camera/image/compressed"]
     assert len(by_topic["/vehicle/emiff/detections"]) == N and len(by_topic["/vehicle/camera/image/compressed"]) == N
     assert all(m.format.startswith("emiff/v1") for m in by_topic["/infrastructure/emiff/feature"])
     assert METADATA_PAIRS in meta

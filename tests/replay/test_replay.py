@@ -47,9 +47,11 @@ def full_size_mcap(tmp_path_factory) -> Path:
 
 
 def expected_by_topic(path: Path) -> dict[str, list[tuple[int, str]]]:
+    """What a replay publishes: every topic but TF (tf2_msgs is not on PyPI; tests/nodes/test_deploy.py)."""
     out = defaultdict(list)
     for m in iter_raw(path):
-        out[m.topic].append((m.log_time_ns, hashlib.sha256(m.data).hexdigest()))
+        if m.type_name != conv.TF_TYPE:
+            out[m.topic].append((m.log_time_ns, hashlib.sha256(m.data).hexdigest()))
     return out
 
 
@@ -75,7 +77,8 @@ class Probe:
 
 
 def sub_probe(env, tmp_path, mcap: Path, expect: int, extra_topics=()) -> Probe:
-    topics = [f"{c.topic}={c.type_name}" for c in read_summary(mcap).channels] + list(extra_topics)
+    topics = [f"{c.topic}={c.type_name}" for c in read_summary(mcap).channels if c.type_name != conv.TF_TYPE]
+    topics += list(extra_topics)
     return Probe(env, tmp_path, "sub", "--topics", *topics, "--expect", str(expect), "--timeout", "60")
 
 
@@ -203,7 +206,7 @@ def test_sigterm_stops_cleanly(ros_domain, small_mcap):
 
 def test_record_keeps_what_it_got_on_sigint(ros_domain, tmp_path, small_mcap):
     out = tmp_path / "rec.mcap"
-    topics = [c.topic for c in read_summary(small_mcap).channels]
+    topics = [c.topic for c in read_summary(small_mcap).channels if c.type_name != conv.TF_TYPE]
     rec = subprocess.Popen([EMIFF, "record", *topics, "-o", str(out), "--discover-timeout", "30"],
                            env=ros_domain, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     # a second recorder that ends by itself after 2 vehicle images

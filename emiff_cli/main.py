@@ -12,7 +12,7 @@ import sys
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sample": ("replay.synthetic.cli", "write a synthetic DAIR-V2X-C-format folder"),
     "convert": ("replay.convert", "DAIR-V2X-C folder -> MCAP of the replay topics"),
-    "replay": ("replay.player", "publish an MCAP's topics with the recorded timing"),
+    "replay": ("replay.play_cli", "publish an MCAP's topics with the recorded timing"),
     "record": ("replay.record", "record topics to an MCAP"),
     "topic": ("replay.topic_tools", "topic list|hz|bw|echo (the ros2 command is not on PyPI)"),
     "model": ("emiff_core.model.summary", "print a preset's shapes, parameters, MACs and transmitted bytes"),

@@ -221,3 +221,15 @@ def test_bad_parameter_is_one_line_and_exit_2(ros_domain, kind, param, value, wa
                          env=ros_domain, cwd=REPO, capture_output=True, text=True, timeout=120)
     err = [line for line in res.stderr.splitlines() if line.strip()]
     assert res.returncode == 2 and len(err) == 1 and err[0].startswith(f"emiff_{kind}_node: {want}"), res.stderr
+
+
+@pytest.mark.parametrize("args,want", [
+    (["--qos", "fast"], "--qos 'fast': expected [TOPIC=]PROFILE with PROFILE one of recorded, reliable"),
+    (["--namespace", "rsu7"], "--namespace 'rsu7': expected an absolute ROS namespace"),
+    (["--pose-rate", "0"], "--pose-rate 0.0: expected a positive rate in Hz"),
+])
+def test_bad_replay_options_are_one_line(ros_domain, tiny_set, args, want):
+    res = subprocess.run([*EMIFF, "replay", str(tiny_set.mcap), *args], env=ros_domain, cwd=REPO,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and res.stderr.startswith("emiff replay: ")
+    assert len(res.stderr.strip().splitlines()) == 1 and want in res.stderr, res.stderr

@@ -194,7 +194,8 @@ class Player:
 
     def _qos_of(self, topic: str, offered_text: str | None):
         """--qos for this topic (or for all), else the recorded offered QoS, else RELIABLE."""
-        from msg_codec.qos import REPLAY_PUB, QosTextError, parse_offered_qos, reliable, best_effort, replay_qos
+        from msg_codec.qos import (FEATURE, REPLAY_PUB, QosTextError, best_effort, parse_offered_qos, reliable,
+                                   replay_qos)
         choice = self.opts.qos.get(topic, self.opts.qos.get("", "recorded"))
         if choice == "reliable":
             return reliable()
@@ -202,8 +203,10 @@ class Player:
             return best_effort()
         if choice == "transient_local":
             return reliable(latched=True)
+        # without a recorded QoS, the feature topic is offered as the infrastructure node offers it
+        fallback = FEATURE if topic.endswith("infrastructure/emiff/feature") else REPLAY_PUB
         try:
-            return replay_qos(parse_offered_qos(offered_text or "", f"{self.path}: {topic} offered_qos_profiles"))
+            return replay_qos(parse_offered_qos(offered_text or "", f"{self.path}: {topic} offered_qos_profiles"), fallback)
         except QosTextError as e:
             raise McapIOError(f"{e}; pass --qos {topic}=reliable to replay it anyway") from None
 

@@ -15,6 +15,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from emiff_core.data import load_pairs
 from emiff_core.geometry.transforms import quaternion_to_rotation
+from msg_codec.qos import parse_offered_qos
 from replay import convert as conv
 from tests.core.dair_fixture import write_dair_fixture
 
@@ -73,6 +74,23 @@ def check_gt(msg, boxes: np.ndarray) -> None:
         assert math.isclose(math.remainder(yaw - b[6], 2 * math.pi), 0.0, abs_tol=1e-9)
 
 
+def check_tf(tf_rows, pairs) -> None:
+    """/tf: world -> vehicle_lidar at each vehicle stamp; /tf_static: the mounting and the roadside camera."""
+    tf = [(m.log_time, msg) for _, c, m, msg in tf_rows if c.topic == "/tf"]
+    assert [t for t, _ in tf] == [p.vehicle_stamp_us * 1000 for p in pairs]
+    for (_, msg), pair in zip(tf, pairs):
+        (t,) = msg.transforms
+        assert (t.header.frame_id, t.child_frame_id) == ("world", "vehicle_lidar")
+        tr = t.transform.translation
+        np.testing.assert_array_equal([tr.x, tr.y, tr.z], pair.T_world_vehicle_lidar[:3, 3])
+    last = {t.child_frame_id: t for _, c, _, msg in tf_rows if c.topic == "/tf_static" for t in msg.transforms}
+    assert {(t.header.frame_id, c) for c, t in last.items()} == {("vehicle_lidar", "vehicle_camera"),
+                                                                  ("world", "infrastructure_camera")}
+    p = pairs[-1]
+    M = np.linalg.inv(p.T_world_vehicle_lidar) @ p.vehicle_cam.T_world_cam   # the mounting, approximately (rigid parts)
+    np.testing.assert_allclose([last["vehicle_camera"].transform.translation.x], [M[0, 3]], atol=1e-3)
+
+
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory) -> Path:
     """2 pairs from the synthetic generator, small images."""
@@ -97,8 +115,14 @@ def test_mcap_decodes_independently_to_the_dataset(source, request, tmp_path, ca
     assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
     tf = {"/tf": conv.TF_TYPE, "/tf_static": conv.TF_TYPE}
     assert {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()} == {**conv.TOPIC_TYPES, **tf}
-    rows = [r for r in rows if r[1].topic not in tf]   # TF: tests/replay/test_qos_tf.py
+    tf_rows = [r for r in rows if r[1].topic in tf]
+    rows = [r for r in rows if r[1].topic not in tf]
     assert len(rows) == 8 * len(pairs)
+    check_tf(tf_rows, pairs)
+    for c in summary.channels.values():   # each channel: the QoS a replay offers, in rosbag2's form
+        (q,) = parse_offered_qos(c.metadata["offered_qos_profiles"])
+        want = ("TRANSIENT_LOCAL", 1) if c.topic == "/tf_static" else ("VOLATILE", 100 if c.topic == "/tf" else 10)
+        assert (q.reliability.name, q.durability.name, q.depth) == ("RELIABLE", *want), c.topic
 
     by_pair = defaultdict(dict)  # pair index -> topic -> decoded
     for schema, channel, message, msg in rows:

@@ -106,7 +106,8 @@ class FrameAssembler:
             elif found.status in ("too_old", "gap"):
                 skipped.append(Skipped(stamp, self._why(found)))
             elif now_ns - arrived >= self.pose_wait_ns or len(self._waiting) > self.max_waiting:
-                skipped.append(Skipped(stamp, self._missing(found.T is None, mount is None)))
+                full = "" if now_ns - arrived >= self.pose_wait_ns else f" (and {self.max_waiting} newer images wait)"
+                skipped.append(Skipped(stamp, self._missing(found.T is None, mount is None) + full))
             else:
                 break
             self._waiting.popleft()

@@ -22,11 +22,14 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
+from rclpy.qos import ReliabilityPolicy
+
 from replay.convert import VEHICLE_IMAGE, VEHICLE_POSE
 from replay.mcap_io import McapIOError, RawMessage, iter_raw, message_stamp_ns, msg_class, read_summary
 
 DEFAULT_LOCK_TYPE = "visualization_msgs/msg/MarkerArray"
 QOS_CHOICES = ("recorded", "reliable", "best_effort", "transient_local")
+BEST_EFFORT_SETTLE_S = 1.0
 _LOOP_GAP_NS = 100_000_000  # gap between passes when the file has < 2 vehicle frames (DAIR-V2X: 10 Hz)
 
 
@@ -235,6 +238,10 @@ class Player:
             return out
         while not self.stop.is_set() and time.monotonic() < deadline and lonely():
             self.stop.wait(0.05)
+        if any(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in self.qos.values()) and not lonely():
+            # a BEST_EFFORT sample sent before the reader has matched this writer in turn is lost (nothing is
+            # resent): give discovery a moment to finish on the readers' side too
+            self.stop.wait(BEST_EFFORT_SETTLE_S)
         if lonely() and self.opts.wait_subscribers_s > 0:
             self.node.get_logger().info(f"no subscriber after {self.opts.wait_subscribers_s:.1f} s on {', '.join(lonely())}")
 

@@ -152,7 +152,10 @@ def vehicle_diag(r: Received) -> dict[str, str]:
 
 
 def start_node(kind: str, env: dict[str, str], log: Path, params: dict, ros_args: tuple[str, ...] = ()) -> subprocess.Popen:
-    """`python -m emiff_{kind}_node --ros-args [ros_args] -p k:=v ...`, stdout+stderr to `log`, its own session."""
+    """`python -m emiff_{kind}_node --ros-args [ros_args] -p k:=v ...`, stdout+stderr to `log`, its own session.
+    The nodes read RELIABLE here unless `sensor_qos` is given: a test publishes each input once and counts on
+    it (a BEST_EFFORT reader drops what arrives before it has matched the writer; tests/nodes/test_deploy.py)."""
+    params = {"sensor_qos": "reliable", **params}
     args = [a for k, v in params.items() for a in ("-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}")]
     with open(log, "ab") as out:
         return subprocess.Popen([sys.executable, "-m", f"emiff_{kind}_node", "--ros-args", *ros_args, *args], env=env,

@@ -58,8 +58,9 @@ def test_best_effort_driver_drives_both_nodes_and_the_recording_replays_fused(ro
     ck = str(tiny_set.checkpoint)
     bus = Bus(ros_domain, tiny_set.mcap, pub_qos=SENSOR_DATA)      # a camera driver's QoS: BEST_EFFORT, depth 5
     rec_path = tmp_path / "rec.mcap"
-    infra = start_node("infra", ros_domain, tmp_path / "infra.log", {"checkpoint": ck})
-    vehicle = start_node("vehicle", ros_domain, tmp_path / "vehicle.log", {"checkpoint": ck, "wait_ms": WAIT_MS})
+    be = {"checkpoint": ck, "sensor_qos": "best_effort"}            # the nodes' default
+    infra = start_node("infra", ros_domain, tmp_path / "infra.log", be)
+    vehicle = start_node("vehicle", ros_domain, tmp_path / "vehicle.log", {**be, "wait_ms": WAIT_MS})
     rec = subprocess.Popen([*EMIFF, "record", FEATURE, *VEHICLE_INPUTS, "-o", str(rec_path), "--discover-timeout", "120"],
                            env=ros_domain, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     vehicle2 = None
@@ -68,12 +69,19 @@ def test_best_effort_driver_drives_both_nodes_and_the_recording_replays_fused(ro
         wait_ready(vehicle, tmp_path / "vehicle.log")
         _readers(bus, INFRA_INPUTS, 1)
         _readers(bus, VEHICLE_INPUTS, 2)                          # the vehicle node and the recorder
+        # best effort: what a writer sends before the reader has matched it too is lost, so pair 0 warms up
+        warm = bus.publish_pair(0)
+        for _ in range(5):
+            if bus.wait_for(lambda: any(r.stamp_ns == warm for r in bus.got[DETECTIONS]), 30):
+                break
+            bus.publish_pair(0)
         stamps = []
-        for k in range(SCENE):
+        for k in range(1, SCENE):
+            n = len(bus.got[DETECTIONS])
             stamps.append(bus.publish_pair(k))
-            bus.wait_count(DETECTIONS, k + 1, timeout_s=120)
+            bus.wait_count(DETECTIONS, n + 1, timeout_s=120)
         live = _fused_frames(bus, stamps)
-        for k, s in enumerate(stamps):
+        for k, s in enumerate(stamps, start=1):
             assert live[s]["fused"] == "1" and int(live[s]["feature_stamp_ns"]) == bus.infra_stamp(k), live[s]
         time.sleep(1.0)                                           # the recorder writes what it received
         rec.send_signal(signal.SIGINT)
@@ -89,8 +97,8 @@ def test_best_effort_driver_drives_both_nodes_and_the_recording_replays_fused(ro
         assert (feat_qos.reliability.name, feat_qos.durability.name) == ("RELIABLE", "TRANSIENT_LOCAL")
         tf = _decoded(rec_path, "/tf")
         poses = {t.header.stamp.sec * 10**9 + t.header.stamp.nanosec: t for m in tf for t in m.transforms}
-        assert sorted(poses) == stamps and {t.child_frame_id for t in poses.values()} == {"vehicle_lidar"}
-        for k, s in enumerate(stamps):
+        assert set(stamps) <= set(poses) and {t.child_frame_id for t in poses.values()} == {"vehicle_lidar"}
+        for k, s in enumerate(stamps, start=1):
             want = tiny_set.pairs[k].T_world_vehicle_lidar
             np.testing.assert_allclose([poses[s].transform.translation.x, poses[s].transform.translation.y],
                                        want[:2, 3], atol=1e-9)
@@ -98,15 +106,18 @@ def test_best_effort_driver_drives_both_nodes_and_the_recording_replays_fused(ro
         assert [(t.header.frame_id, t.child_frame_id) for t in static] == [("vehicle_lidar", "vehicle_camera")]
 
         # replayed (with the recorded QoS) to a fresh vehicle node: every frame fuses again
-        vehicle2 = start_node("vehicle", ros_domain, tmp_path / "vehicle2.log", {"checkpoint": ck, "wait_ms": WAIT_MS})
+        vehicle2 = start_node("vehicle", ros_domain, tmp_path / "vehicle2.log", {**be, "wait_ms": WAIT_MS})
         wait_ready(vehicle2, tmp_path / "vehicle2.log")
+        n_live, n_diag = len(bus.got[DETECTIONS]), len(bus.got[DIAGNOSTICS])
         res = subprocess.run([*EMIFF, "replay", str(rec_path), "--wait-subscribers", "120"], env=ros_domain,
                              cwd=REPO, capture_output=True, text=True, timeout=300)
         assert res.returncode == 0, res.stderr[-3000:]
         assert "not published (message package not installed): /tf" in res.stdout + res.stderr
-        bus.wait_count(DETECTIONS, 2 * SCENE, timeout_s=120)
-        replayed = {r.stamp_ns: vehicle_diag(r) for r in bus.wait_count(DIAGNOSTICS, 2 * SCENE, 120, "emiff_vehicle_node")[SCENE:]}
-        assert sorted(replayed) == stamps
+        bus.wait_count(DETECTIONS, n_live + len(stamps), timeout_s=120)
+        time.sleep(2.0)                                           # pair 0, if recorded more than once
+        replayed = {r.stamp_ns: vehicle_diag(r) for r in bus.got[DIAGNOSTICS][n_diag:]
+                    if r.msg.status[0].name == "emiff_vehicle_node"}
+        assert set(stamps) <= set(replayed)
         assert all(d["fused"] == "1" for d in replayed.values()), replayed
     finally:
         codes = [stop(p) for p in (infra, vehicle, vehicle2) if p is not None]

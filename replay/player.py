@@ -2,7 +2,11 @@
 
 Messages go out as the raw CDR bytes of the file (publisher.publish(bytes), spec/ros2_from_pypi.md §6),
 in file order (the converter's order: pairs in data_info order, each pair sorted by log time), at
-log-time spacing divided by --rate. Publishers are RELIABLE (msg_codec/qos.py), and before the first
+log-time spacing divided by --rate. Each topic is published with the QoS its recording says the original
+publisher offered (channel metadata `offered_qos_profiles`, as rosbag2 stores it; RELIABLE when absent),
+unless --qos overrides it; topics whose message package is not installed (tf2_msgs is not on PyPI) are
+left out with one line. --namespace NS puts every topic under NS; --pose-rate/--pose-offset-ms replace the
+vehicle pose by a resampled localization stream (replay/pose_resample.py). Before the first
 message the player waits (up to --wait-subscribers) until every publisher has a matched reader (or as many
 as --readers TOPIC=N asks, e.g. a node and a recorder on one topic), so no frame is lost to discovery.
 --lock-step TOPIC waits after each vehicle image for the response with that image's stamp (the vehicle
@@ -12,18 +16,20 @@ needs all of them.
 """
 from __future__ import annotations
 
-import argparse
-import sys
 import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
+from rclpy.qos import ReliabilityPolicy
+
 from msg_codec.topics import CLOCK as CLOCK_TOPIC
-from replay.convert import VEHICLE_IMAGE
+from replay.convert import VEHICLE_IMAGE, VEHICLE_POSE
 from replay.mcap_io import McapIOError, RawMessage, iter_raw, message_stamp_ns, msg_class, read_summary
 
 DEFAULT_LOCK_TYPE = "visualization_msgs/msg/MarkerArray"
+QOS_CHOICES = ("recorded", "reliable", "best_effort", "transient_local")
+BEST_EFFORT_SETTLE_S = 1.0
 _LOOP_GAP_NS = 100_000_000  # gap between passes when the file has < 2 vehicle frames (DAIR-V2X: 10 Hz)
 
 
@@ -41,6 +47,10 @@ class PlayOptions:
     topics: list[str] | None = None
     restamp: bool = False
     min_readers: dict[str, int] = field(default_factory=dict)   # topic -> readers to wait for (else 1)
+    qos: dict[str, str] = field(default_factory=dict)   # topic ('' = every topic) -> profile name (QOS_CHOICES)
+    namespace: str = ""
+    pose_rate_hz: float | None = None
+    pose_offset_ms: float = 0.0
 
 
 @dataclass
@@ -139,7 +149,7 @@ class Player:
     def __init__(self, node, path: str, opts: PlayOptions, stop: threading.Event):
         from replay.convert import METADATA_PAIRS
         from replay.mcap_io import read_metadata
-        from msg_codec.qos import CLOCK, REPLAY_PUB
+        from msg_codec.qos import CLOCK
         self.node, self.path, self.opts, self.stop = node, path, opts, stop
         self.summary = read_summary(path)
         types = self.summary.topic_types()
@@ -150,11 +160,13 @@ class Player:
                  if t not in types or (opts.topics is not None and t not in opts.topics)]
         if extra:
             raise McapIOError(f"--readers {', '.join(extra)}: not a topic this replay publishes from {path}")
-        self.topics = [t for t in types if opts.topics is None or t in opts.topics]
+        self.topics = self._playable(types, opts.topics)
         pairs_meta = read_metadata(path).get(METADATA_PAIRS)
         self.grouped = pairs_meta is not None  # converter file: sequence = pair index
         self.vehicle_stamps = _vehicle_stamps(pairs_meta, path)
-        self.pubs = {t: node.create_publisher(msg_class(types[t]), t, REPLAY_PUB) for t in self.topics}
+        self.qos = {t: self._qos_of(t, self.summary.offered_qos().get(t)) for t in self.topics}
+        self.pubs = {t: node.create_publisher(msg_class(types[t]), opts.namespace + t, self.qos[t]) for t in self.topics}
+        self.poses = self._resampled_poses()
         self.restampers = {t: _Restamper(types[t]) for t in self.topics} if opts.restamp else {}
         self.clock_pub = None
         if opts.clock:
@@ -163,15 +175,61 @@ class Player:
         self.lock = _LockStep(node, opts.lock_step, opts.lock_type) if opts.lock_step else None
         self.stats = PlayStats()
 
+    def _playable(self, types: dict[str, str], wanted: list[str] | None) -> list[str]:
+        """The file's topics (or those asked for) whose message class imports; the others named once."""
+        out, left_out = [], []
+        for t in types:
+            if wanted is not None and t not in wanted:
+                continue
+            try:
+                msg_class(types[t])
+                out.append(t)
+            except McapIOError:
+                if wanted is not None:
+                    raise
+                left_out.append(f"{t} [{types[t]}]")
+        if left_out:
+            self.node.get_logger().info(f"not published (message package not installed): {', '.join(left_out)}")
+        return out
+
+    def _qos_of(self, topic: str, offered_text: str | None):
+        """--qos for this topic (or for all), else the recorded offered QoS, else RELIABLE."""
+        from msg_codec.qos import (FEATURE, REPLAY_PUB, QosTextError, best_effort, parse_offered_qos, reliable,
+                                   replay_qos)
+        choice = self.opts.qos.get(topic, self.opts.qos.get("", "recorded"))
+        if choice == "reliable":
+            return reliable()
+        if choice == "best_effort":
+            return best_effort()
+        if choice == "transient_local":
+            return reliable(latched=True)
+        # without a recorded QoS, the feature topic is offered as the infrastructure node offers it
+        fallback = FEATURE if topic.endswith("infrastructure/emiff/feature") else REPLAY_PUB
+        try:
+            return replay_qos(parse_offered_qos(offered_text or "", f"{self.path}: {topic} offered_qos_profiles"), fallback)
+        except QosTextError as e:
+            raise McapIOError(f"{e}; pass --qos {topic}=reliable to replay it anyway") from None
+
+    def _resampled_poses(self) -> list:
+        """--pose-rate: the vehicle pose stream rebuilt at that rate and offset (stamp order), else []."""
+        from replay.convert import VEHICLE_POSE
+        if self.opts.pose_rate_hz is None:
+            return []
+        if VEHICLE_POSE not in self.topics:
+            raise McapIOError(f"--pose-rate: {self.path} has no {VEHICLE_POSE} to resample (or it is not replayed)")
+        from replay.pose_resample import resample
+        return resample([(m.log_time_ns, m.data) for m in iter_raw(self.path, [VEHICLE_POSE])],
+                        self.opts.pose_rate_hz, self.opts.pose_offset_ms)
+
     def wait_for_subscribers(self) -> None:
         """Until every publisher has a matched reader, and the lock-step reader a matched writer (or the
         timeout): nothing lost to discovery."""
         deadline = time.monotonic() + self.opts.wait_subscribers_s
-        pubs = list(self.pubs.values()) + ([self.clock_pub] if self.clock_pub else [])
+        pubs = list(self.pubs.items()) + ([("/clock", self.clock_pub)] if self.clock_pub else [])
 
         def lonely() -> list[str]:
-            out = [f"{p.topic_name} ({p.get_subscription_count()}/{self.opts.min_readers.get(p.topic_name, 1)} readers)"
-                   for p in pubs if p.get_subscription_count() < self.opts.min_readers.get(p.topic_name, 1)]
+            out = [f"{p.topic_name} ({p.get_subscription_count()}/{self.opts.min_readers.get(t, 1)} readers)"
+                   for t, p in pubs if p.get_subscription_count() < self.opts.min_readers.get(t, 1)]
             if self.lock is not None and self.lock.sub.get_publisher_count() == 0:
                 out.append(f"{self.opts.lock_step} (lock-step, no publisher)")
             return out
@@ -181,6 +239,10 @@ class Player:
                 said = lonely()
                 self.node.get_logger().info(f"waiting for readers on {', '.join(said)}")
             self.stop.wait(0.05)
+        if any(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in self.qos.values()) and not lonely():
+            # a BEST_EFFORT sample sent before the reader has matched this writer in turn is lost (nothing is
+            # resent): give discovery a moment to finish on the readers' side too
+            self.stop.wait(BEST_EFFORT_SETTLE_S)
         if lonely() and self.opts.wait_subscribers_s > 0:
             self.node.get_logger().info(f"no subscriber after {self.opts.wait_subscribers_s:.1f} s on {', '.join(lonely())}")
 
@@ -221,6 +283,7 @@ class Player:
         remaining = None if self.opts.limit is None else self.opts.limit - self.stats.vehicle_frames
         last_clock = None
         awaited = None  # (stamp sent, RawMessage) of the vehicle image whose response is due once its frame is out
+        pose_i = 0      # next resampled pose (--pose-rate)
         for msg in iter_raw(self.path, self.topics):
             if self.stop.is_set():
                 break
@@ -242,6 +305,10 @@ class Player:
             if self.clock_pub is not None and t_log != last_clock:
                 self._publish_clock(t_log)
                 last_clock = t_log
+            if self.poses:
+                pose_i = self._publish_poses(pose_i, msg.log_time_ns, offset_ns)
+                if msg.topic == VEHICLE_POSE:
+                    continue
             sent_stamp = self._publish(msg)
             if msg.topic == VEHICLE_IMAGE:
                 self.stats.vehicle_frames += 1
@@ -250,6 +317,18 @@ class Player:
         if awaited is not None and not self.stop.is_set():
             t0_wall += self._lock_wait(awaited[0])
         return t0_wall
+
+    def _publish_poses(self, i: int, log_time_ns: int, offset_ns: int) -> int:
+        """Resampled poses up to one period past this message's log time (so an image always has a pose on
+        both sides when it goes out); returns the index of the next one."""
+        lead = int(1e9 / self.opts.pose_rate_hz)
+        pub = self.pubs[VEHICLE_POSE]
+        while i < len(self.poses) and self.poses[i].stamp_ns <= log_time_ns + lead:
+            data = self.poses[i].data if not offset_ns else restamp_cdr(self.poses[i].data, self.poses[i].stamp_ns + offset_ns)
+            pub.publish(data)
+            self.stats.published[VEHICLE_POSE] += 1
+            i += 1
+        return i
 
     def _frame_done(self, image: RawMessage, msg: RawMessage) -> bool:
         """Lock-step waits once the vehicle frame is out: its camera_info and poses follow the image at the
@@ -303,84 +382,3 @@ class Player:
         from rclpy.duration import Duration
         for p in self.pubs.values():
             p.wait_for_all_acked(Duration(nanoseconds=int(timeout_s * 1e9)))
-
-
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="emiff replay", description=__doc__.split("\n")[0])
-    p.add_argument("mcap", help="input .mcap (from emiff convert or emiff record)")
-    p.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1.0)")
-    p.add_argument("--loop", action="store_true", help="start again at the end")
-    p.add_argument("--start", type=float, default=0.0, help="skip the first SEC seconds of log time")
-    p.add_argument("--limit", type=int, default=None, help="stop after N vehicle frames (pairs), all passes counted")
-    p.add_argument("--clock", action="store_true", help="publish /clock (rosgraph_msgs/Clock) with the log time")
-    p.add_argument("--lock-step", default=None, metavar="TOPIC", help="after each vehicle image wait for TOPIC")
-    p.add_argument("--lock-type", default=DEFAULT_LOCK_TYPE, help=f"type of the lock-step topic ({DEFAULT_LOCK_TYPE})")
-    p.add_argument("--lock-timeout", type=float, default=5.0, help="seconds to wait per frame (default 5)")
-    p.add_argument("--wait-subscribers", type=float, default=5.0,
-                   help="seconds to wait for a matched reader on every topic before starting (default 5)")
-    p.add_argument("--readers", action="append", default=[], metavar="TOPIC=N",
-                   help="wait for N matched readers on TOPIC before starting, not 1 (repeatable)")
-    p.add_argument("--topics", nargs="+", default=None, help="only these topics")
-    p.add_argument("--restamp", action="store_true", help="header.stamp := publish wall time (latency benchmarks)")
-    return p
-
-
-def _options(a: argparse.Namespace) -> PlayOptions:
-    for name, value, ok in (("--rate", a.rate, a.rate > 0), ("--start", a.start, a.start >= 0),
-                            ("--limit", a.limit, a.limit is None or a.limit > 0),
-                            ("--lock-timeout", a.lock_timeout, a.lock_timeout > 0),
-                            ("--wait-subscribers", a.wait_subscribers, a.wait_subscribers >= 0)):
-        if not ok:
-            raise ValueError(f"{name} {value}: expected a positive number")
-    return PlayOptions(rate=a.rate, loop=a.loop, start_s=a.start, limit=a.limit, clock=a.clock,
-                       lock_step=a.lock_step, lock_type=a.lock_type, lock_timeout_s=a.lock_timeout,
-                       wait_subscribers_s=a.wait_subscribers, topics=a.topics, restamp=a.restamp,
-                       min_readers=parse_readers(a.readers))
-
-
-def parse_readers(items: list[str]) -> dict[str, int]:
-    """['/a=2', '/b=3'] -> {'/a': 2, '/b': 3}; a malformed item -> ValueError naming it."""
-    out: dict[str, int] = {}
-    for item in items:
-        topic, sep, n = item.rpartition("=")
-        if not sep or not topic.startswith("/") or not n.isdigit() or int(n) < 1:
-            raise ValueError(f"--readers {item!r}: expected TOPIC=N, e.g. /vehicle/camera/image/compressed=2")
-        out[topic] = int(n)
-    return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    a = _parser().parse_args(argv)
-    try:
-        opts = _options(a)
-        if opts.lock_step:
-            msg_class(opts.lock_type)
-    except (ValueError, McapIOError) as e:
-        print(f"emiff replay: {e}", file=sys.stderr)
-        return 2
-    from msg_codec.ros_env import init_tool
-    stop = init_tool()  # SIGINT/SIGTERM set `stop`: exit 0
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    node = rclpy.create_node("emiff_replay")
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    try:
-        player = Player(node, a.mcap, opts, stop)
-        spinner.start()
-        stats = player.run()
-        player.flush()
-    except McapIOError as e:
-        print(f"emiff replay: {e}", file=sys.stderr)
-        return 2
-    finally:
-        executor.shutdown()
-        if spinner.is_alive():
-            spinner.join(timeout=5)  # a spinning thread alive at interpreter exit aborts the process
-        node.destroy_node()
-        rclpy.try_shutdown()
-    for topic, n in sorted(stats.published.items()):
-        print(f"  {topic:<42} {n:>7}")
-    print(stats.line(), flush=True)
-    return 0

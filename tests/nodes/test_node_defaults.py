@@ -1,5 +1,6 @@
-"""Node parameters have one source, each node's PARAMS: config/*.yaml lists exactly those names with those
-defaults (same value and type), and the topic defaults are the names of msg_codec/topics.py."""
+"""Node parameters have one source, each node's PARAMS table: config/*.yaml lists exactly those names with those
+defaults (same value and type), and each node's topic names are the project's (msg_codec/topics.py; the nodes
+use them relative, so that a namespace moves them)."""
 from pathlib import Path
 
 import pytest
@@ -16,17 +17,17 @@ REPO = Path(__file__).resolve().parents[2]
                                                (vehicle_node, "config/vehicle_node.yaml")])
 def test_yaml_lists_every_parameter_with_its_default(module, yaml_file):
     doc = yaml.safe_load((REPO / yaml_file).read_text())
-    assert list(doc) == [module.NAME]
-    params = doc[module.NAME]["ros__parameters"]
-    assert list(params) == list(module.PARAMS)                     # same names, same order
-    for k, v in module.PARAMS.items():
+    assert list(doc) == ["/**"]
+    params = doc["/**"]["ros__parameters"]
+    defaults = {p.name: p.default for p in module.PARAMS}
+    assert list(params) == list(defaults)                           # same names, same order
+    for k, v in defaults.items():
         assert params[k] == v and type(params[k]) is type(v), (yaml_file, k, params[k], v)
 
 
-def test_topic_defaults_are_the_project_topic_names():
+def test_node_topics_are_the_project_topic_names():
     names = {v for k, v in vars(topics).items() if k.isupper() and isinstance(v, str) and v.startswith("/")}
     for module in (infra_node, vehicle_node):
-        for k, v in module.PARAMS.items():
-            if k.endswith("_topic"):
-                assert v in names, (module.NAME, k, v)
-    assert len(names) == len(set(names)) >= 12
+        for key, name in module.TOPICS.items():
+            assert ("/" + name.lstrip("/")) in names, (module.NAME, key, name)
+    assert len(names) == 12

@@ -22,10 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
+from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE
+
 DEMO_SEED = 2027                 # the shipped checkpoint trains on other seeds (emiff_core/checkpoints/MAKING.md)
 DEMO_PAIRS, DEMO_FRAMES_PER_SCENE = 60, 10    # 6 scenes: the val split gets one (replay/synthetic/layout.py)
 CACHE = Path(os.environ.get("EMIFF_CACHE", Path.home() / ".cache" / "emiff"))
-DETECTIONS, FEATURE, DIAGNOSTICS = "/vehicle/emiff/detections", "/infrastructure/emiff/feature", "/diagnostics"
 REPLAY_RATE = 1000.0             # lock-step paces the replay; gaps between scenes/batches are not waited out
 WAIT_MS = 60_000.0               # lock-step: every frame waits for its own feature (online == offline)
 
@@ -78,7 +79,9 @@ def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) ->
     from msg_codec.ros_env import ros_env
     from replay.convert import GT_BOXES, TOPIC_TYPES
     py, env = sys.executable, ros_env()
-    node = ["-p", f"device:={a.device}"]        # empty strings are not passed: `-p x:=` parses as no value
+    # lock-step: every frame must arrive, so the nodes read the replay RELIABLE (their default, best_effort,
+    # is for camera drivers that publish with the sensor-data QoS)
+    node = ["-p", f"device:={a.device}", "-p", "sensor_qos:=reliable"]  # `-p x:=` (empty) parses as no value
     node += [arg for k in ("checkpoint", "preset") if getattr(a, k) for arg in ("-p", f"{k}:={getattr(a, k)}")]
     inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
     record = [FEATURE, DETECTIONS, DIAGNOSTICS, *inputs, GT_BOXES]
@@ -100,11 +103,16 @@ def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) ->
 
 def finalize_recording(rec_path: Path, input_mcap: Path, out_mcap: Path, args_meta: dict[str, str]) -> None:
     """OUT/demo.mcap = the recording (exact CDR lengths) + the pair ids, so `emiff eval --mcap` can score it."""
-    from replay.convert import METADATA_PAIRS
-    from replay.mcap_io import McapWriter, exact_cdr, iter_raw, msg_class, read_metadata
+    from replay.convert import METADATA_PAIRS, TF_TYPE
+    from replay.mcap_io import McapWriter, exact_cdr, iter_raw, msg_class, read_metadata, read_summary
     classes: dict[str, type] = {}
     with McapWriter(out_mcap, library="emiff demo") as w:
+        for c in read_summary(rec_path).channels:   # the recorded offered QoS (and TF channels) carried over
+            w.channel(c.topic, c.type_name, c.offered_qos)
         for m in iter_raw(rec_path):
+            if m.type_name == TF_TYPE:   # written by the recorder itself (no rclpy class): already exact
+                w.write(m.topic, m.type_name, m.data, m.log_time_ns, m.publish_time_ns)
+                continue
             cls = classes.setdefault(m.type_name, msg_class(m.type_name))
             w.write(m.topic, m.type_name, exact_cdr(m.data, cls), m.log_time_ns, m.publish_time_ns)
         w.add_metadata(METADATA_PAIRS, read_metadata(input_mcap)[METADATA_PAIRS])
@@ -123,11 +131,11 @@ def summarize(mcap: Path, pairs, results_dir: Path) -> tuple[dict, object]:
     from emiff_core.results import read_results
     from replay.record_results import mcap_to_results, read_recording
     rec = read_recording(mcap)
-    vd = [f.diag or {} for f in rec.frames]
-    fused = sum(d.get("fused") == "1" for d in vd)
-    lat = {f"vehicle.{k}": _pct([float(d[k]) for d in vd if k in d])
+    vd = [f.diag.timings_ms for f in rec.frames if f.diag is not None]
+    fused = sum(f.diag is not None and f.diag.fused for f in rec.frames)
+    lat = {f"vehicle.{k}": _pct([d[k] for d in vd if k in d])
            for k in ("decode_ms", "prepare_ms", "model_ms", "frame_ms", "waited_ms")}
-    lat.update({f"infra.{k}": _pct([float(d[k]) for d in rec.infra_diag if k in d])
+    lat.update({f"infra.{k}": _pct([d.timings_ms[k] for d in rec.infra_diag if k in d.timings_ms])
                 for k in ("decode_ms", "prepare_ms", "model_ms", "encode_ms", "frame_ms")})
     feats = list(rec.features.values())
     res, _, _, _ = score(pairs, read_results(mcap_to_results(mcap, results_dir)), "dair")

@@ -30,7 +30,7 @@ import numpy as np
 
 from emiff_cli import link_net
 from emiff_cli.demo import DemoError, check_checkpoint, ensure_data
-from emiff_cli.launch import Launcher, Proc, wait_for_line
+from emiff_cli.launch import Launcher, Proc
 from replay.convert import (INFRA_CAM_POSE, INFRA_IMAGE, INFRA_INFO, VEHICLE_CAM_POSE, VEHICLE_IMAGE,
                             VEHICLE_INFO, VEHICLE_POSE)
 
@@ -93,8 +93,10 @@ def host_procs(a, hosts: link_net.LinkHosts, out: Path, env: dict) -> tuple[list
     """(capture and nodes, whose readiness is awaited; recorders)."""
     ns, py, logs = link_net.ns_cmd, sys.executable, out / "logs"
     wire, zstd = parse_wire(a.wire)
-    node = ["-p", f"device:={a.device}"] + [x for k in ("checkpoint", "preset") if getattr(a, k)
-                                            for x in ("-p", f"{k}:={getattr(a, k)}")]
+    # sensor_qos reliable: the cameras are replayed on the node's own host (no link), and a local replay must
+    # lose no frame to a full UDP buffer on this loaded CPU (the nodes' default best_effort is for drivers)
+    node = ["-p", f"device:={a.device}", "-p", "sensor_qos:=reliable"] + [
+        x for k in ("checkpoint", "preset") if getattr(a, k) for x in ("-p", f"{k}:={getattr(a, k)}")]
     pairing = [x for k in ("max_age_ms", "wait_ms") if getattr(a, k) is not None
                for x in ("-p", f"{k}:={float(getattr(a, k))}")]
     first = [Proc("capture", ns(hosts.vehicle_ns, [py, "-m", "emiff_cli.link_wire", link_net.DEV, str(out / "wire.json"),
@@ -102,7 +104,7 @@ def host_procs(a, hosts: link_net.LinkHosts, out: Path, env: dict) -> tuple[list
     if a.infra == "node":
         first.append(Proc("infra", ns(hosts.infra_ns, [py, "-m", "emiff_infra_node", "--ros-args", *node, "-p",
                                                        f"wire:={wire}", "-p", f"zstd:={str(zstd).lower()}",
-                                                       "-p", f"diagnostics_topic:={INFRA_DIAG}"]), env, logs / "infra.log"))
+                                                       "-r", f"{VEHICLE_DIAG}:={INFRA_DIAG}"]), env, logs / "infra.log"))
     first.append(Proc("vehicle", ns(hosts.vehicle_ns, [py, "-m", "emiff_vehicle_node", "--ros-args", *node, *pairing]),
                       env, logs / "vehicle.log"))
     # each recorder also reads one small local input, so that its replay waits for it (--readers TOPIC=2)
@@ -135,6 +137,18 @@ def replay_procs(a, hosts, out: Path, env: dict, start_at_ns: int, n_frames: int
         infra = [py, "-m", "emiff_cli.link_features", str(out / "features.mcap"), "--start-at", str(start_at_ns),
                  "--readers", "2", "--depth", str(a.feature_depth), "--lifespan-ms", str(a.feature_lifespan_ms)]
     return [Proc("replay_infra", ns(hosts.infra_ns, infra), env, logs / "replay_infra.log"), *procs]
+
+
+def wait_for_line(path: Path, text: str, timeout_s: float, stop, alive) -> bool:
+    """True once `text` is in the log `path` (a child's readiness line); False on timeout, stop or its exit."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop.is_set():
+        if path.is_file() and text in path.read_text(errors="replace"):
+            return True
+        if not alive():
+            return False
+        time.sleep(0.1)
+    return False
 
 
 class Run:

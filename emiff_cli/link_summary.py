@@ -113,7 +113,7 @@ def frame_numbers(mcap: Path, pairs, results_dir: Path) -> dict:
     """fused / vehicle-only, AP of the recorded detections (GT from the dataset), vehicle timings."""
     from emiff_cli.demo import summarize
     s, rec = summarize(mcap, pairs, results_dir)
-    vd = [fr.diag or {} for fr in rec.frames]
+    vd = [fr.diag.values if fr.diag is not None else {} for fr in rec.frames]   # as published (strings)
     reasons: dict[str, int] = {}
     for d in vd:
         reasons[d.get("reason", "?")] = reasons.get(d.get("reason", "?"), 0) + 1

@@ -130,3 +130,46 @@ def test_rate_and_wire_arguments():
     args = LinkShape(6_000_000, queue_ms=100).tbf_args()
     assert args == ["rate", "6000000bit", "burst", "7500", "limit", "75000"]
     assert LinkShape(1_000_000).tbf_args()[3:] == ["3028", "limit", str(16 * 1514)]   # floors: 2 and 16 packets
+
+
+def _rtps_data_frame(stamp_ns: int, source_ns: int, sn: int, dport: int) -> bytes:
+    """Ethernet + IPv4 + UDP + an RTPS message (INFO_TS, DATA of a user writer with a CDR header stamp)."""
+    import struct
+    sec, nsec = divmod(stamp_ns, 1_000_000_000)
+    payload = b"\x00\x01\x00\x00" + struct.pack("<iI", sec, nsec) + b"payload!"
+    ts_sec, ts_ns = divmod(source_ns, 1_000_000_000)
+    info_ts = struct.pack("<BBH", 0x09, 0x01, 8) + struct.pack("<iI", ts_sec, (ts_ns << 32) // 1_000_000_000)
+    body = struct.pack("<HH", 0, 16) + b"\x00\x00\x00\x00" + b"\x00\x00\x12\x03" + struct.pack("<iI", 0, sn) + payload
+    data = struct.pack("<BBH", 0x15, 0x05, len(body)) + body          # flags: little endian, D (data)
+    rtps = b"RTPS\x02\x03\x01\x0f" + bytes(range(12)) + info_ts + data
+    udp = struct.pack("!HHHH", 40000, dport, 8 + len(rtps), 0) + rtps
+    ip = struct.pack("!BBHHHBBH4s4s", 0x45, 0, 20 + len(udp), 7, 0, 64, 17, 0, bytes([10, 77, 0, 1]), bytes([10, 77, 0, 2]))
+    return b"\x02" * 6 + b"\x04" * 6 + b"\x08\x00" + ip + udp
+
+
+def test_capture_classes_samples_and_survives_truncated_packets():
+    from emiff_cli.link_wire import Capture, ports
+    cap = Capture(domain=29)
+    user_port = ports(29)[1] + 1                     # a participant's user-traffic port (odd offset)
+    frame = _rtps_data_frame(stamp_ns=1_700_000_000_123_456_789, source_ns=1_700_000_000_150_000_000, sn=5,
+                             dport=user_port)
+    cap.add(frame, outgoing=False, t_ns=1_700_000_000_160_000_000)
+    cap.add(frame, outgoing=False, t_ns=1_700_000_000_170_000_000)   # the same sample again: a resend
+    r = cap.report()
+    assert {k: sum(v.values()) for k, v in r["bytes"].items()} == {"in/data": len(frame), "in/resent": len(frame)}
+    (s,) = r["samples"]
+    assert s["stamp_ns"] == 1_700_000_000_123_456_789 and s["complete_ns"] == 1_700_000_000_160_000_000
+    assert abs(s["source_ns"] - 1_700_000_000_150_000_000) <= 1
+    meta = _rtps_data_frame(1, 1, 1, dport=ports(29)[0])                 # to the SPDP port: discovery
+    cap.add(meta, outgoing=True, t_ns=1)
+    assert sum(cap.report()["bytes"]["out/discovery"].values()) == len(meta)
+    for n in range(len(frame)):                      # bytes on the wire are untrusted: no cut may raise
+        Capture(domain=29).add(frame[:n], outgoing=False, t_ns=0)
+
+
+def test_replay_shift_stamps_needs_start_at():
+    from replay.play_cli import _options, _parser
+    with pytest.raises(ValueError, match="--shift-stamps needs --start-at"):
+        _options(_parser().parse_args(["x.mcap", "--shift-stamps"]))
+    opts = _options(_parser().parse_args(["x.mcap", "--start-at", "123", "--shift-stamps"]))
+    assert (opts.start_at_ns, opts.shift_stamps) == (123, True)

@@ -38,6 +38,14 @@ def autocast(device: torch.device, enabled: bool):
     return torch.autocast(device_type="cuda", dtype=dtype)
 
 
+def full_precision(device: torch.device | str):
+    """A region where autocast is off (CPU and CUDA alike): geometry (voxel projection, sampling coordinates,
+    box decoding) runs in float32/float64 there even inside a mixed-precision forward. Under bf16 autocast the
+    projection matmul would put sampled pixels 4.5-15 px off (fp16: inf), docs/realtime.md."""
+    dev_type = torch.device(device).type
+    return torch.autocast(device_type=dev_type if dev_type in ("cpu", "cuda") else "cpu", enabled=False)
+
+
 def make_grad_scaler(device: torch.device, enabled: bool):
     """A GradScaler only for fp16 autocast (bf16 has fp32's range); otherwise None."""
     if enabled and autocast_dtype(device) is torch.float16:
@@ -52,3 +60,18 @@ def resolve_amp(amp: bool | None, device: torch.device) -> bool:
     if amp and device.type != "cuda":
         raise ValueError("--amp needs a CUDA device (CPU runs fp32, as the official config); drop --amp or use --device cuda")
     return amp
+
+
+def cores_available() -> int:
+    """CPU cores this process may run on (its affinity mask, e.g. a taskset or a container's cpuset)."""
+    import os
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:       # not Linux
+        return os.cpu_count() or 1
+
+
+def torch_threads(requested: int = 0) -> int:
+    """Intra-op threads for a node's model: `requested` when > 0, else every core the process may use.
+    Why all of them even with two nodes on one host: docs/realtime.md (measured both ways)."""
+    return requested if requested > 0 else cores_available()

@@ -43,12 +43,25 @@ def parse_wire(wire: str, zstd: bool) -> WireSetting:
     return WireSetting(dtype, quant or None, bool(zstd))
 
 
-def load_model(checkpoint: str, preset: str, device: str) -> tuple[ModelConfig, InfraHalf]:
-    """Checkpoint ('' = the shipped one) -> (cfg, InfraHalf in eval mode on device); preset '' = the checkpoint's."""
+def load_model(checkpoint: str, preset: str, device: str, fast: bool = False,
+               warm: bool = False) -> tuple[ModelConfig, InfraHalf]:
+    """Checkpoint ('' = the shipped one) -> (cfg, InfraHalf in eval mode on device); preset '' = the checkpoint's.
+    fast: the exact fast path (emiff_core/model/accelerate.py); warm: one dummy frame first, so the first
+    real frame costs what every frame costs (and the fast path's trace is made)."""
     try:
-        return load_half_checkpoint(InfraHalf, checkpoint, preset, device)
+        cfg, model = load_half_checkpoint(InfraHalf, checkpoint, preset, device)
     except CheckpointError as e:
         raise SetupError(str(e)) from None
+    if fast:
+        from emiff_core.model.accelerate import accelerate
+        model = accelerate(model)
+    if warm:
+        import cv2
+        w, h = cfg.image_size
+        jpeg = cv2.imencode(".jpg", np.zeros((h, w, 3), np.uint8))[1].tobytes()
+        K = np.array([[w, 0.0, w / 2], [0.0, w, h / 2], [0.0, 0.0, 1.0]])
+        run_infra(cfg, model, InfraInput(jpeg, K, (w, h), np.eye(4), 0), 0, WireSetting("fp32", None, False))
+    return cfg, model
 
 
 @dataclass(frozen=True)

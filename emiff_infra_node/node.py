@@ -13,7 +13,9 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage
 
+import torch
 from diagnostic_msgs.msg import DiagnosticArray
+from emiff_core.device import torch_threads
 from emiff_infra_node import core
 from msg_codec.camera import camera_info_arrays, pose_to_T, stamp_to_ns
 from msg_codec.diagnostics import Level, diagnostic_array
@@ -24,7 +26,7 @@ from msg_codec.qos import DIAGNOSTICS, FEATURE, SENSOR_SUB
 
 NAME = "emiff_infra_node"
 FRAME_ID = "infrastructure_camera"
-PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "wire": "fp32", "zstd": False, "threads": 0,
+PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "fast": True, "wire": "fp32", "zstd": False, "threads": 0,
           "sync_queue": 10, "image_topic": "/infrastructure/camera/image/compressed",
           "camera_info_topic": "/infrastructure/camera/camera_info", "pose_topic": "/infrastructure/camera/pose",
           "feature_topic": "/infrastructure/emiff/feature", "diagnostics_topic": "/diagnostics"}
@@ -34,11 +36,11 @@ class InfraNode(Node):
     def __init__(self):
         super().__init__(NAME)
         p = {k: self.declare_parameter(k, v).value for k, v in PARAMS.items()}
-        if p["threads"] > 0:
-            import torch
-            torch.set_num_threads(p["threads"])
+        self.threads = torch_threads(p["threads"])
+        torch.set_num_threads(self.threads)
         self.wire = core.parse_wire(p["wire"], p["zstd"])
-        self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"])
+        # loaded, warmed up and run on this thread, the executor's only one (emiff_core/model_thread.py: why)
+        self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"], fast=p["fast"], warm=True)
         self.sync = ExactTimeSync(("image", "info", "pose"), queue_size=p["sync_queue"])
         self.seq = 0
         self.busy_s = 0.0    # time inside callbacks, and inside the model call
@@ -51,7 +53,8 @@ class InfraNode(Node):
                                 ("image", CompressedImage, p["image_topic"])):
             self.create_subscription(cls, topic, lambda msg, key=key: self.on_input(key, msg), SENSOR_SUB)
         self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} wire {self.wire.format} "
-                               f"on {p['device']}; {p['image_topic']} -> {p['feature_topic']}")
+                               f"on {p['device']} (fast {p['fast']}, {self.threads} threads); "
+                               f"{p['image_topic']} -> {p['feature_topic']}")
 
     def on_input(self, key: str, msg) -> None:
         t0 = time.perf_counter()

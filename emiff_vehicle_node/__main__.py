@@ -7,14 +7,14 @@ import sys
 def main(args: list[str] | None = None) -> int:
     """Init (after the SHM profile), spin, tear down; SIGINT/SIGTERM -> 0, a bad parameter -> 2.
 
-    Two executor threads: the model runs in its own callback group while subscriptions keep being served."""
+    One executor thread for the ROS side; the model has its own thread (node.py, emiff_core/model_thread.py)."""
     from msg_codec.ros_env import run_node
 
     def make_node():
         from emiff_vehicle_node.node import VehicleNode  # the ROS node class, imported after rclpy.init
         return VehicleNode()
     from emiff_vehicle_node.core import SetupError
-    return run_node("emiff_vehicle_node", make_node, SetupError, args, threads=2)
+    return run_node("emiff_vehicle_node", make_node, SetupError, args)
 
 
 if __name__ == "__main__":

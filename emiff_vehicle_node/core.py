@@ -31,12 +31,37 @@ class FeatureMismatch(ValueError):
     """A well-formed feature frame that this model cannot use (shape or padding of another preset)."""
 
 
-def load_model(checkpoint: str, preset: str, device: str) -> tuple[ModelConfig, VehicleHalf]:
-    """Checkpoint ('' = the shipped one) -> (cfg, VehicleHalf in eval mode on device); preset '' = the checkpoint's."""
+def load_model(checkpoint: str, preset: str, device: str, fast: bool = False,
+               warm: bool = False) -> tuple[ModelConfig, VehicleHalf]:
+    """Checkpoint ('' = the shipped one) -> (cfg, VehicleHalf in eval mode on device); preset '' = the checkpoint's.
+    fast: the exact fast path (emiff_core/model/accelerate.py); warm: run two dummy frames (vehicle-only and
+    fused) so that the first real frame costs what every frame costs (and the fast path's traces are made)."""
     try:
-        return load_half_checkpoint(VehicleHalf, checkpoint, preset, device)
+        cfg, model = load_half_checkpoint(VehicleHalf, checkpoint, preset, device)
     except CheckpointError as e:
         raise SetupError(str(e)) from None
+    if fast:
+        from emiff_core.model.accelerate import accelerate
+        model = accelerate(model)
+    if warm:
+        warm_up(cfg, model)
+    return cfg, model
+
+
+def warm_up(cfg: ModelConfig, model: VehicleHalf) -> None:
+    """Two frames of a camera of exactly cfg.image_size looking along +x: vehicle-only, then fused."""
+    import cv2
+    w, h = cfg.image_size
+    jpeg = cv2.imencode(".jpg", np.zeros((h, w, 3), np.uint8))[1].tobytes()
+    K = np.array([[w, 0.0, w / 2], [0.0, w, h / 2], [0.0, 0.0, 1.0]])
+    cam_from_lidar = np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
+    T_world_cam = np.linalg.inv(cam_from_lidar)                       # T_world<-vehicle_lidar = identity
+    pad = padded_size(h, w, cfg.pad_divisor)
+    feature = InfraFeature(np.zeros((1, *expected_shape(cfg, pad)), np.float32), K, (1.0, 1.0), w, pad,
+                           T_world_cam, 0, 0, 0)
+    inp = VehicleInput(jpeg, K, T_world_cam, np.eye(4), 0)
+    for f in (None, feature) if cfg.use_infra else (None,):
+        run_vehicle(cfg, model, inp, f)
 
 
 def extrinsic(T_world_cam: np.ndarray, T_world_vehicle_lidar: np.ndarray) -> np.ndarray:

@@ -1,24 +1,26 @@
 """emiff_vehicle_node: vehicle camera + pose and /infrastructure/emiff/feature -> /vehicle/emiff/detections.
 
-A thin rclpy shell (STYLE.md §9) around core.py and pairing.py. Two callback groups on a 2-thread executor:
-`io` (subscriptions, the pairing timer: short) and `compute` (the model), so features keep arriving and
-wait_ms deadlines are kept while a frame runs; frames leave the pairing in order and the compute callback
-runs them in that order: exactly one detections message per vehicle frame, stamp = vehicle image stamp.
+A thin rclpy shell (STYLE.md §9) around core.py and pairing.py. The executor (one thread) serves the
+subscriptions and the pairing timer, so features keep arriving and wait_ms deadlines are kept while a
+frame runs; all torch work (loading, warm-up, every frame) runs on one ModelThread (emiff_core/model_thread.py:
+a model run from another thread than the one that loaded it was 1.6x slower, docs/realtime.md). Frames
+leave the pairing in order and the model thread runs them in that order: exactly one detections message
+per vehicle frame, stamp = vehicle image stamp.
 A bad feature costs one error line and is dropped; its frame then runs vehicle-only.
 """
 from __future__ import annotations
 
 import time
-from collections import deque
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage
 from visualization_msgs.msg import MarkerArray
 
+from emiff_core.device import torch_threads
 from emiff_core.model.detections import Detections
+from emiff_core.model_thread import ModelThread
 from emiff_vehicle_node import core
 from emiff_vehicle_node.pairing import Pairing
 from msg_codec.camera import camera_info_arrays, pose_to_T, stamp_to_ns
@@ -34,7 +36,7 @@ FRAME_ID = "vehicle_lidar"
 # Pairing deadline check. Always on: cancelling a timer from a callback races with the multi-threaded
 # executor's wait ("timer is canceled" RCLError); an idle tick costs microseconds.
 TIMER_S = 0.01
-PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "max_age_ms": 200.0, "wait_ms": 300.0, "threads": 0,
+PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "fast": True, "max_age_ms": 200.0, "wait_ms": 300.0, "threads": 0,
           "sync_queue": 10, "image_topic": "/vehicle/camera/image/compressed",
           "camera_info_topic": "/vehicle/camera/camera_info", "camera_pose_topic": "/vehicle/camera/pose",
           "pose_topic": "/vehicle/pose", "feature_topic": "/infrastructure/emiff/feature",
@@ -45,26 +47,23 @@ class VehicleNode(Node):
     def __init__(self):
         super().__init__(NAME)
         p = {k: self.declare_parameter(k, v).value for k, v in PARAMS.items()}
-        if p["threads"] > 0:
-            import torch
-            torch.set_num_threads(p["threads"])
-        self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"])
+        self.threads = torch_threads(p["threads"])
+        self.worker = ModelThread(lambda: core.load_model(p["checkpoint"], p["preset"], p["device"], fast=p["fast"],
+                                                          warm=True), name="vehicle-model", threads=self.threads)
+        self.cfg = self.worker.model[0]
         self.sync = ExactTimeSync(("image", "info", "cam_pose", "pose"), queue_size=p["sync_queue"])
         self.pairing = Pairing(p["max_age_ms"], p["wait_ms"])
-        self.jobs: deque = deque()
         self.counts = {"frames_fused": 0, "frames_vehicle_only": 0, "bad_features": 0}
         self.io_s = self.compute_s = self.model_s = 0.0   # seconds in io / compute callbacks, in the model call
-        io, compute = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
         self.det_pub = self.create_publisher(MarkerArray, p["detections_topic"], DETECTIONS)
         self.diag = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], DIAGNOSTICS)
-        self.kick = self.create_guard_condition(self.on_compute, compute)
-        self.create_timer(TIMER_S, self.release, io)
-        self.create_subscription(CompressedImage, p["feature_topic"], self.on_feature, FEATURE, callback_group=io)
+        self.create_timer(TIMER_S, self.tick)
+        self.create_subscription(CompressedImage, p["feature_topic"], self.on_feature, FEATURE)
         for key, cls, topic in (("info", CameraInfo, p["camera_info_topic"]), ("cam_pose", PoseStamped, p["camera_pose_topic"]),
                                 ("pose", PoseStamped, p["pose_topic"]), ("image", CompressedImage, p["image_topic"])):
-            self.create_subscription(cls, topic, lambda msg, key=key: self.on_input(key, msg), SENSOR_SUB,
-                                     callback_group=io)
-        self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} on {p['device']}, "
+            self.create_subscription(cls, topic, lambda msg, key=key: self.on_input(key, msg), SENSOR_SUB)
+        self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} on {p['device']} "
+                               f"(fast {p['fast']}, {self.threads} threads), "
                                f"max_age_ms {p['max_age_ms']} wait_ms {p['wait_ms']}; -> {p['detections_topic']}")
 
     def on_input(self, key: str, msg) -> None:
@@ -92,24 +91,28 @@ class VehicleNode(Node):
         self.release()
         self.io_s += time.perf_counter() - t0
 
+    def tick(self) -> None:
+        self.worker.check()      # a bug that stopped the model thread ends the process (traceback), no hang
+        self.release()
+
     def release(self) -> None:
-        """Move decided frames to the compute queue (io group: from the inputs and the timer)."""
+        """Hand decided frames to the model thread, in order (executor thread: inputs and the timer)."""
         if self.pairing.waiting():
-            self.jobs.extend(self.pairing.ready(time.monotonic_ns()))
-            if self.jobs:
-                self.kick.trigger()
+            for job in self.pairing.ready(time.monotonic_ns()):
+                self.worker.submit(self.run, job)
 
-    def on_compute(self) -> None:
-        while self.jobs:
-            self.run(self.jobs.popleft())
+    def destroy_node(self) -> None:
+        self.worker.close()      # finish the frame in flight before the publishers go
+        super().destroy_node()
 
-    def run(self, job) -> None:
+    def run(self, loaded, job) -> None:
+        """One frame on the model thread: run_vehicle, detections, diagnostics."""
         t0 = time.perf_counter()
         m, feature = job.frame, job.feature
         try:
             K, _, _, _ = camera_info_arrays(m["info"])
             inp = core.VehicleInput(bytes(m["image"].data), K, pose_to_T(m["cam_pose"]), pose_to_T(m["pose"]), m.stamp_ns)
-            out = core.run_vehicle(self.cfg, self.model, inp, feature)
+            out = core.run_vehicle(self.cfg, loaded[1], inp, feature)
             dets, values = out.detections, dict(out.timings_ms)
         except (CodecError, ValueError, RuntimeError) as e:  # one bad frame: publish no boxes, stay up
             self.get_logger().error(f"vehicle frame at stamp {m.stamp_ns} failed: {type(e).__name__}: {e}")

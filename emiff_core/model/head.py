@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from emiff_core.device import full_precision
 from emiff_core.model import box_coder, losses
 from emiff_core.model.anchors import make_anchors, num_anchors_per_cell
 from emiff_core.model.assigner import assign
@@ -96,7 +97,8 @@ class AnchorHead(nn.Module):
         for b, g in enumerate(gt_boxes):
             if g.dim() != 2 or g.shape[1] != 7:
                 raise ValueError(f"AnchorHead.loss: gt_boxes[{b}] has shape {tuple(g.shape)}, expected (G, 7)")
-        tg = [self.targets(g) for g in gt_boxes]
+        with full_precision(cls.device):      # anchor IoU and box encoding in float32 under any autocast
+            tg = [self.targets(g) for g in gt_boxes]
         # mmdet3d anchor_target_3d: num_total_pos = sum over images of max(#pos, 1)
         num_pos = float(sum(max(int(t.pos.sum()), 1) for t in tg))
         loss_cls = losses.sigmoid_focal_loss(cls.reshape(-1), torch.cat([t.labels for t in tg]),
@@ -104,7 +106,7 @@ class AnchorHead(nn.Module):
         pos_reg = torch.cat([reg[b][t.pos] for b, t in enumerate(tg)])          # (P, 7)
         pos_dir = torch.cat([dr[b][t.pos] for b, t in enumerate(tg)])           # (P, 2)
         deltas = torch.cat([t.deltas for t in tg])
-        pred_s, tgt_s = losses.add_sin_difference(pos_reg, deltas)
+        pred_s, tgt_s = losses.add_sin_difference(pos_reg.float(), deltas)
         return {"loss_cls": loss_cls,
                 "loss_bbox": losses.smooth_l1_loss(pred_s, tgt_s, num_pos),
                 "loss_dir": losses.direction_loss(pos_dir, torch.cat([t.dir_bins for t in tg]), num_pos)}
@@ -113,7 +115,8 @@ class AnchorHead(nn.Module):
     def predict(self, out: HeadOutput) -> list[Detections]:
         """test_cfg (§7): top nms_pre by score, score > score_thr, rotated NMS at nms_thr, max_num, yaw from dir."""
         cls, reg, dr = self._flat(out)
-        return [self._predict_one(cls[b], reg[b], dr[b]) for b in range(cls.shape[0])]
+        with full_precision(cls.device):      # decoding in float32, NMS in float64, under any autocast
+            return [self._predict_one(cls[b], reg[b], dr[b]) for b in range(cls.shape[0])]
 
     def _predict_one(self, cls: Tensor, reg: Tensor, dr: Tensor) -> Detections:
         cfg = self.cfg

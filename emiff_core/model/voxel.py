@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from emiff_core.device import full_precision
 from emiff_core.model.config import ModelConfig
 from emiff_core.model.views import ViewBatch
 
@@ -87,6 +88,18 @@ def project_centers(points: Tensor, view: ViewBatch) -> tuple[Tensor, Tensor, Te
     return u, v, depth
 
 
+def sampling_grid(view: ViewBatch, cfg: ModelConfig, dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
+    """Every voxel centre's grid_sample coordinate in this view, (B, 1, N, 2) in [-1, 1] for the padded image
+    (§6 step 4), and its depth (B, N). Always in `dtype` (float32 or float64), autocast off: in bf16 the
+    projection would put pixels several px off."""
+    with full_precision(view.K.device):
+        H_pad, W_pad = view.pad_hw
+        points = voxel_centers(cfg, device=view.K.device, dtype=dtype)       # (N, 3)
+        u, v, depth = project_centers(points, view)                          # (B, N) each
+        grid = torch.stack([u / W_pad * 2 - 1, v / H_pad * 2 - 1], dim=-1).unsqueeze(1)
+        return grid.to(dtype), depth
+
+
 def sample_view(feat: Tensor, view: ViewBatch, cfg: ModelConfig) -> tuple[Tensor, Tensor]:
     """Sample one side's image features at every voxel centre (§6).
 
@@ -97,18 +110,13 @@ def sample_view(feat: Tensor, view: ViewBatch, cfg: ModelConfig) -> tuple[Tensor
     _check_view(feat, view)
     B, C, h, w = feat.shape
     X, Y, Z = cfg.n_voxels
-    H_pad, W_pad = view.pad_hw
-    points = voxel_centers(cfg, device=feat.device, dtype=torch.float32)   # (N, 3)
-    u, v, depth = project_centers(points, view.to(feat.device))            # (B, N) each
-    # step 4: normalise by the padded image size
-    gx = u / W_pad * 2 - 1
-    gy = v / H_pad * 2 - 1
-    # pixel coordinates stay at least float32: in half precision u ~ 960 px would be off by ~0.5 px
+    # pixel coordinates stay at least float32 whatever the features' dtype or an enclosing autocast
     sdtype = torch.float64 if feat.dtype == torch.float64 else torch.float32
-    grid = torch.stack([gx, gy], dim=-1).unsqueeze(1).to(sdtype)           # (B, 1, N, 2)
-    # step 5: nearest, zeros outside, align_corners=True
-    sampled = F.grid_sample(feat.to(sdtype), grid, mode="nearest", padding_mode="zeros",
-                            align_corners=True).to(feat.dtype)                # (B, C, 1, N)
+    with full_precision(feat.device):
+        grid, depth = sampling_grid(view.to(feat.device), cfg, sdtype)     # (B, 1, N, 2), (B, N)
+        # step 5: nearest, zeros outside, align_corners=True
+        sampled = F.grid_sample(feat.to(sdtype), grid, mode="nearest", padding_mode="zeros",
+                                align_corners=True).to(feat.dtype)            # (B, C, 1, N)
     # step 6: (N,) is (Z, Y, X) with x fastest -> (B, C, X, Y, Z)
     vol = sampled.reshape(B, C, Z, Y, X).permute(0, 1, 4, 3, 2)
     # the pixel grid_sample reads: round((g + 1) / 2 * (size - 1)), same formula and rounding (half to even)

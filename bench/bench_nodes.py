@@ -1,6 +1,6 @@
 """Node overhead and end-to-end latency at a preset (default lite), two node processes on this machine.
 
-    .venv/bin/python bench/bench_nodes.py [--preset lite] [--pairs 8] [--checkpoint CK] [--data ROOT]
+    .venv/bin/python bench/bench_nodes.py [--preset lite] [--pairs 8] [--checkpoint CK] [--data ROOT] [--no-fast] [--json]
 
 Frames go one at a time (the next pair is published when the previous detections arrived), so each number
 is one frame's own cost, not queueing. Two phases of --pairs pairs each, the same two node processes:
@@ -18,6 +18,13 @@ Reported:
   - end-to-end latency: vehicle image published -> detections received in this process, p50 / p95; in phase 2
     it includes the infrastructure node's work, since the vehicle waits for the frame's own feature;
   - the nodes' stage latencies from /diagnostics.
+  - node over plain: in phase 1, after each node frame (nodes idle), this process runs the same frame through
+    the plain functions (run_infra, then run_vehicle with the feature the infrastructure node sent), on
+    models loaded and warmed up on this thread as the nodes do; per frame the node's run time (decode +
+    prepare + model [+ encode]) over the plain one, median over the frames: node and plain interleaved;
+  - exact_max_diff: the same frames through the eager and the fast model in this process, the largest
+    difference of boxes and scores (inf if the box counts differ) and of the infrastructure f_T.
+--json ends the output with one JSON line of the headline numbers (frame p50s, end to end, ratios, diffs).
 The first frame of each phase is left out (one-off initialisation in phase 1).
 Without --checkpoint a randomly initialised checkpoint of the preset is used (timing does not depend on
 the weights; its classifier is spread out so that NMS sees boxes). Without --data, synthetic pairs at the
@@ -26,6 +33,7 @@ default 960x540 are generated into a temporary folder.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
@@ -63,9 +71,66 @@ def pct(v) -> str:
 PHASES = ("each node on its own", "as a pipeline")
 
 
-def run(a, work: Path) -> None:
+def pair_inputs(bus: Bus, k: int):
+    """Pair k's replay messages as the plain functions' inputs: (InfraInput, VehicleInput)."""
+    from rclpy.serialization import deserialize_message
+    from emiff_infra_node.core import InfraInput
+    from emiff_vehicle_node.core import VehicleInput
+    from msg_codec.camera import camera_info_arrays, pose_to_T
+    from replay.mcap_io import msg_class
+    m = {r.topic: deserialize_message(r.data, msg_class(r.type_name)) for r in bus.pairs[k]}
+    K_i, _, w, h = camera_info_arrays(m["/infrastructure/camera/camera_info"])
+    inf = InfraInput(bytes(m["/infrastructure/camera/image/compressed"].data), K_i, (w, h),
+                     pose_to_T(m["/infrastructure/camera/pose"]), bus.infra_stamp(k))
+    K_v, _, _, _ = camera_info_arrays(m["/vehicle/camera/camera_info"])
+    stamp = next(r.log_time_ns for r in bus.pairs[k] if r.topic == "/vehicle/camera/image/compressed")
+    veh = VehicleInput(bytes(m["/vehicle/camera/image/compressed"].data), K_v, pose_to_T(m["/vehicle/camera/pose"]),
+                       pose_to_T(m["/vehicle/pose"]), stamp)
+    return inf, veh
+
+
+class Plain:
+    """Both halves loaded and warmed up on this thread (fast as the nodes, and eager for exact_max_diff)."""
+
+    def __init__(self, ck, fast: bool, wire: str):
+        import torch
+        from emiff_core.device import torch_threads
+        from emiff_infra_node import core as ic
+        from emiff_vehicle_node import core as vc
+        torch.set_num_threads(torch_threads(0))
+        self.ic, self.vc, self.wire = ic, vc, ic.parse_wire(wire, False)
+        self.cfg, self.infra = ic.load_model(str(ck), "", "cpu", fast=fast, warm=True)
+        _, self.vehicle = vc.load_model(str(ck), "", "cpu", fast=fast, warm=True)
+        _, self.infra_eager = ic.load_model(str(ck), "", "cpu", warm=True)
+        _, self.vehicle_eager = vc.load_model(str(ck), "", "cpu", warm=True)
+        self.ms = {"infra": [], "vehicle": []}
+        self.diff = 0.0
+
+    def frame(self, inp_i, inp_v, feature_bytes: bytes) -> None:
+        """The timed plain run of one frame (the node's feature), then the eager-vs-fast comparison."""
+        out_i = self.ic.run_infra(self.cfg, self.infra, inp_i, 0, self.wire)
+        self.ms["infra"].append(sum(out_i.timings_ms.values()))
+        feature = self.vc.decode_feature(feature_bytes, self.cfg)
+        out_v = self.vc.run_vehicle(self.cfg, self.vehicle, inp_v, feature)
+        self.ms["vehicle"].append(sum(out_v.timings_ms.values()))
+        ref_i = self.ic.run_infra(self.cfg, self.infra_eager, inp_i, 0, self.wire)
+        f_fast = self.vc.decode_feature(out_i.frame, self.cfg).f_T
+        f_ref = self.vc.decode_feature(ref_i.frame, self.cfg).f_T
+        ref_v = self.vc.run_vehicle(self.cfg, self.vehicle_eager, inp_v, feature).detections
+        got = out_v.detections
+        d = float(np.abs(f_fast - f_ref).max())
+        if len(got) != len(ref_v):
+            d = float("inf")
+        elif len(got):
+            d = max(d, float(np.abs(got.boxes - ref_v.boxes).max()), float(np.abs(got.scores - ref_v.scores).max()))
+        self.diff = max(self.diff, d)
+
+
+def run(a, work: Path) -> dict:
+    from msg_codec.feature_frame import msg_to_frame_bytes
     from replay.convert import convert
     from replay.synthetic.cli import generate
+    from tests.nodes.harness import FEATURE
     root, n = a.data, 2 * a.pairs
     if root is None:
         root = work / "dair"
@@ -77,8 +142,10 @@ def run(a, work: Path) -> None:
     if len(bus.pairs) < n:
         raise SystemExit(f"{root}: {len(bus.pairs)} pairs, the two phases need {n} (2 x --pairs)")
     logs = {k: work / f"{k}.log" for k in ("infra", "vehicle")}
-    nodes = {"infra": start_node("infra", env, logs["infra"], {"checkpoint": ck, "wire": a.wire}),
-             "vehicle": start_node("vehicle", env, logs["vehicle"], {"checkpoint": ck, "wait_ms": 60000.0})}
+    fast = str(a.fast).lower()
+    nodes = {"infra": start_node("infra", env, logs["infra"], {"checkpoint": ck, "wire": a.wire, "fast": fast}),
+             "vehicle": start_node("vehicle", env, logs["vehicle"], {"checkpoint": ck, "wait_ms": 60000.0, "fast": fast})}
+    plain = Plain(ck, a.fast, a.wire)
     e2e = []
     try:
         for k, p in nodes.items():
@@ -92,15 +159,18 @@ def run(a, work: Path) -> None:
             bus.publish_pair(k, sides=("vehicle",))
             r = bus.wait_count(DETECTIONS, k + 1, timeout_s=600)[-1]
             e2e.append((r.recv_ns - t0) / 1e6)
+            if k < a.pairs:   # the nodes are idle now: the same frame through the plain functions
+                bus.wait_count(DIAGNOSTICS, k + 1, timeout_s=60, name="emiff_vehicle_node")
+                plain.frame(*pair_inputs(bus, k), msg_to_frame_bytes(bus.got[FEATURE][k].msg))
         bus.wait_count(DIAGNOSTICS, n, 30, name="emiff_vehicle_node")
     finally:
         codes = {k: stop(p) for k, p in nodes.items()}
         bus.close()
-    print(f"preset {a.preset}, wire {a.wire}, {a.pairs - 1} frames timed per phase, exit codes {codes}")
-    report(bus, e2e, a.pairs)
+    print(f"preset {a.preset}, wire {a.wire}, fast {a.fast}, {a.pairs - 1} frames timed per phase, exit codes {codes}")
+    return report(bus, e2e, a.pairs, plain)
 
 
-def report(bus: Bus, e2e: list[float], m: int) -> None:
+def report(bus: Bus, e2e: list[float], m: int, plain: Plain) -> dict:
     got = bus.got[DIAGNOSTICS]
     v_all = [d for d in (diagnostic_values(r.msg, "emiff_vehicle_node") for r in got) if d]
     i_all = [d for d in (diagnostic_values(r.msg, "emiff_infra_node") for r in got) if d]
@@ -131,6 +201,22 @@ def report(bus: Bus, e2e: list[float], m: int) -> None:
                 print(f"  {side + '.' + k:<27}{pct(f(ds, k))}")
         print(f"feature: {v[-1]['feature_payload_bytes']} B payload, {v[-1]['feature_frame_bytes']} B frame; "
               f"fused {sum(d['fused'] == '1' for d in v)}/{len(v)}")
+    sl = slice(1, m)                                # phase 1 less its first frame
+    run_ms = {"infra": [sum(float(d[k]) for k in ("decode_ms", "prepare_ms", "model_ms", "encode_ms")) for d in i_all[sl]],
+              "vehicle": [sum(float(d[k]) for k in ("decode_ms", "prepare_ms", "model_ms")) for d in v_all[sl]]}
+    ratio = {k: float(np.median(np.divide(run_ms[k], plain.ms[k][sl]))) for k in run_ms}
+    print("\nnode over plain (phase 1, same frames, interleaved)   node ms p50  plain ms p50  median ratio")
+    for k in run_ms:
+        print(f"  {k:<50}{np.median(run_ms[k]):8.1f} {np.median(plain.ms[k][sl]):12.1f} {ratio[k]:10.3f}")
+    print(f"exact_max_diff (fast vs eager: boxes, scores, f_T) {plain.diff:.3g}")
+    return {"vehicle_frame_ms_p50": float(np.median(f(v_all[sl], "frame_ms"))),
+            "infra_frame_ms_p50": float(np.median(f(i_all[sl], "frame_ms"))),
+            "end_to_end_ms_p50": float(np.median(e2e[m + 1:2 * m])),
+            "end_to_end_own_ms_p50": float(np.median(e2e[1:m])),
+            "vehicle_node_over_plain": ratio["vehicle"], "infra_node_over_plain": ratio["infra"],
+            "vehicle_plain_ms_p50": float(np.median(plain.ms["vehicle"][sl])),
+            "infra_plain_ms_p50": float(np.median(plain.ms["infra"][sl])),
+            "exact_max_diff": plain.diff}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -141,9 +227,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", type=Path, default=None)
     p.add_argument("--wire", default="fp32")
     p.add_argument("--domain", type=int, default=57, help="ROS_DOMAIN_ID for this run (1..101)")
+    p.add_argument("--fast", action=argparse.BooleanOptionalAction, default=True, help="the nodes' exact fast path")
+    p.add_argument("--json", action="store_true", help="end with one JSON line of the headline numbers")
     a = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="bench_nodes_") as d:
-        run(a, Path(d))
+        out = run(a, Path(d))
+    import torch
+    out.update(preset=a.preset, fast=a.fast, threads=torch.get_num_threads(), pairs=a.pairs)
+    if a.json:
+        print(json.dumps(out))
     return 0
 
 

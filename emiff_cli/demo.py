@@ -38,6 +38,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="", help="must match the checkpoint's (default: the checkpoint's)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     p.add_argument("--wire", default="fp32", help="fp32 (paper), fp16, int8-per-tensor, int8-per-channel")
+    p.add_argument("--fast", action=argparse.BooleanOptionalAction, default=True,
+                   help="the nodes' exact fast path (equal to eager within 1e-4; default on)")
     p.add_argument("--out", type=Path, default=Path("emiff_demo"), help="output folder (default ./emiff_demo)")
     p.add_argument("--frames", type=int, default=10, help="vehicle frames to replay, 0 = the whole split (default 10)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object on the last line")
@@ -78,7 +80,7 @@ def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) ->
     from msg_codec.ros_env import ros_env
     from replay.convert import GT_BOXES, TOPIC_TYPES
     py, env = sys.executable, ros_env()
-    node = ["-p", f"device:={a.device}"]        # empty strings are not passed: `-p x:=` parses as no value
+    node = ["-p", f"device:={a.device}", "-p", f"fast:={str(a.fast).lower()}"]   # empty strings are not passed: `-p x:=` parses as no value
     node += [arg for k in ("checkpoint", "preset") if getattr(a, k) for arg in ("-p", f"{k}:={getattr(a, k)}")]
     inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
     record = [FEATURE, DETECTIONS, DIAGNOSTICS, *inputs, GT_BOXES]

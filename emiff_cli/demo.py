@@ -80,7 +80,8 @@ def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) ->
     from msg_codec.ros_env import ros_env
     from replay.convert import GT_BOXES, TOPIC_TYPES
     py, env = sys.executable, ros_env()
-    node = ["-p", f"device:={a.device}", "-p", f"fast:={str(a.fast).lower()}"]   # empty strings are not passed: `-p x:=` parses as no value
+    node = ["-p", f"device:={a.device}", "-p", f"fast:={str(a.fast).lower()}"]
+    # empty strings are not passed: `-p x:=` parses as no value
     node += [arg for k in ("checkpoint", "preset") if getattr(a, k) for arg in ("-p", f"{k}:={getattr(a, k)}")]
     inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
     record = [FEATURE, DETECTIONS, DIAGNOSTICS, *inputs, GT_BOXES]

@@ -47,6 +47,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--wire", default=None, help="--checkpoint: simulate the link (fp32, fp16, int8-per-tensor, ...)")
     p.add_argument("--fast", action=argparse.BooleanOptionalAction, default=True,
                    help="--checkpoint: the nodes' exact fast path (equal to eager within 1e-4; default on)")
+    p.add_argument("--bf16", action="store_true", help="--checkpoint: conv-heavy modules in bf16 (faster, NOT exact)")
     p.add_argument("--data", type=Path, required=True, help="DAIR-V2X-C root (cooperative-vehicle-infrastructure/)")
     p.add_argument("--split", default="val", help="cooperative split: train/val/test/test_A or all (default val)")
     p.add_argument("--split-file", type=Path, help="split JSON (default: DATA/cooperative-split-data.json, else bundled)")
@@ -68,7 +69,8 @@ def _source_dir(args) -> Path:
     if kind == "checkpoint":
         from emiff_core.infer import predict_split
         return Path(predict_split(args.checkpoint, args.data, args.split, args.split_file, out, args.device,
-                                  wire=args.wire, no_infra=args.no_infra, fast=args.fast))
+                                  wire=args.wire, no_infra=args.no_infra, fast=args.fast,
+                                  bf16=args.bf16))
     from replay.record_results import mcap_to_results
     return Path(mcap_to_results(args.mcap, out))
 

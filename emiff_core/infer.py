@@ -36,18 +36,23 @@ def transmitted_bytes(f_T: Tensor, wire: str | tuple[str, str] | None) -> int:
     return f_T.numel() * _WIRE_ITEMSIZE[dtype] + n_scales * _SCALE_BYTES
 
 
-def load_model(checkpoint, device: torch.device, wire: str | None = None, fast: bool = False) -> EmiffDetector:
+def load_model(checkpoint, device: torch.device, wire: str | None = None, fast: bool = False,
+               bf16: bool = False) -> EmiffDetector:
     """A detector from a checkpoint (weights_only), in eval mode on `device`. checkpoint None: the shipped default.
-    fast: both halves through the exact fast path the nodes run (emiff_core/model/accelerate.py)."""
+    fast: both halves through the exact fast path the nodes run (emiff_core/model/accelerate.py); bf16 (with
+    fast): the conv-heavy modules in bf16, not exact (emiff_core/model/bf16.py)."""
     cfg, state, _ = load_checkpoint(checkpoint)
     model = EmiffDetector(cfg, wire=wire)
     model.load_state_dict(state)
     model = model.to(device).eval()
     if fast:
-        from emiff_core.model.accelerate import accelerate
+        from emiff_core.model.accelerate import FastOptions, accelerate
+        opts = FastOptions(bf16=bf16)
         if model.infra is not None:
-            model.infra = accelerate(model.infra)
-        model.vehicle = accelerate(model.vehicle)
+            model.infra = accelerate(model.infra, opts)
+        model.vehicle = accelerate(model.vehicle, opts)
+    elif bf16:
+        raise ValueError("bf16 needs the fast path: drop --no-fast")
     return model
 
 
@@ -67,12 +72,13 @@ def predict_batch(model: EmiffDetector, batch: Batch, no_infra: bool = False) ->
 
 
 def predict_split(checkpoint, root, split: str = "val", split_file=None, out_dir="results", device="auto",
-                  wire: str | None = None, no_infra: bool = False, limit: int | None = None, fast: bool = True) -> Path:
+                  wire: str | None = None, no_infra: bool = False, limit: int | None = None, fast: bool = True,
+                  bf16: bool = False) -> Path:
     """Run `checkpoint` on every pair of `split` and write OUT_DIR/{vehicle_id}.json (results.py). -> out_dir."""
     from emiff_core.data import load_pairs
     from emiff_core.results import write_results
     dev = pick_device(device) if isinstance(device, str) else torch.device(device)
-    model = load_model(checkpoint, dev, wire, fast)
+    model = load_model(checkpoint, dev, wire, fast, bf16)
     pairs = load_pairs(root, split=split, split_file=split_file, limit=limit)
     ds = PairDataset(pairs, model.cfg, train=False)
     collate = make_collate(model.cfg.pad_divisor)
@@ -98,10 +104,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--limit", type=int, default=None)
     p.add_argument("--fast", action=argparse.BooleanOptionalAction, default=True,
                    help="the exact fast path (BN folding, channels_last, jit; equal to eager within 1e-4), default on")
+    p.add_argument("--bf16", action="store_true", help="conv-heavy modules in bf16 (faster, NOT exact: AP changes)")
     a = p.parse_args(argv)
     from emiff_core.data.errors import DatasetError
     try:
-        out = predict_split(a.checkpoint, a.data, a.split, a.split_file, a.out, a.device, a.wire, a.no_infra, a.limit, a.fast)
+        out = predict_split(a.checkpoint, a.data, a.split, a.split_file, a.out, a.device, a.wire, a.no_infra, a.limit,
+                            a.fast, a.bf16)
     except (ValueError, OSError, DatasetError) as e:
         print(f"emiff infer: {e}", file=sys.stderr)
         return 1

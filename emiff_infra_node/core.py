@@ -44,17 +44,20 @@ def parse_wire(wire: str, zstd: bool) -> WireSetting:
 
 
 def load_model(checkpoint: str, preset: str, device: str, fast: bool = False,
-               warm: bool = False) -> tuple[ModelConfig, InfraHalf]:
+               warm: bool = False, bf16: bool = False) -> tuple[ModelConfig, InfraHalf]:
     """Checkpoint ('' = the shipped one) -> (cfg, InfraHalf in eval mode on device); preset '' = the checkpoint's.
-    fast: the exact fast path (emiff_core/model/accelerate.py); warm: one dummy frame first, so the first
+    fast: the exact fast path (emiff_core/model/accelerate.py), bf16: its conv-heavy modules in bf16 (not
+    exact); warm: one dummy frame first, so the first
     real frame costs what every frame costs (and the fast path's trace is made)."""
     try:
         cfg, model = load_half_checkpoint(InfraHalf, checkpoint, preset, device)
     except CheckpointError as e:
         raise SetupError(str(e)) from None
+    if bf16 and not fast:
+        raise SetupError("parameter bf16: needs fast:=true (the bf16 modules are part of the fast path)")
     if fast:
-        from emiff_core.model.accelerate import accelerate
-        model = accelerate(model)
+        from emiff_core.model.accelerate import FastOptions, accelerate
+        model = accelerate(model, FastOptions(bf16=bf16))
     if warm:
         import cv2
         w, h = cfg.image_size

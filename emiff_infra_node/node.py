@@ -26,7 +26,8 @@ from msg_codec.qos import DIAGNOSTICS, FEATURE, SENSOR_SUB
 
 NAME = "emiff_infra_node"
 FRAME_ID = "infrastructure_camera"
-PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "fast": True, "wire": "fp32", "zstd": False, "threads": 0,
+PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "fast": True, "bf16": False, "threads": 0,
+          "wire": "fp32", "zstd": False,
           "sync_queue": 10, "image_topic": "/infrastructure/camera/image/compressed",
           "camera_info_topic": "/infrastructure/camera/camera_info", "pose_topic": "/infrastructure/camera/pose",
           "feature_topic": "/infrastructure/emiff/feature", "diagnostics_topic": "/diagnostics"}
@@ -40,7 +41,8 @@ class InfraNode(Node):
         torch.set_num_threads(self.threads)
         self.wire = core.parse_wire(p["wire"], p["zstd"])
         # loaded, warmed up and run on this thread, the executor's only one (emiff_core/model_thread.py: why)
-        self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"], fast=p["fast"], warm=True)
+        self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"], fast=p["fast"],
+                                               warm=True, bf16=p["bf16"])
         self.sync = ExactTimeSync(("image", "info", "pose"), queue_size=p["sync_queue"])
         self.seq = 0
         self.busy_s = 0.0    # time inside callbacks, and inside the model call
@@ -53,7 +55,7 @@ class InfraNode(Node):
                                 ("image", CompressedImage, p["image_topic"])):
             self.create_subscription(cls, topic, lambda msg, key=key: self.on_input(key, msg), SENSOR_SUB)
         self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} wire {self.wire.format} "
-                               f"on {p['device']} (fast {p['fast']}, {self.threads} threads); "
+                               f"on {p['device']} (fast {p['fast']}, bf16 {p['bf16']}, {self.threads} threads); "
                                f"{p['image_topic']} -> {p['feature_topic']}")
 
     def on_input(self, key: str, msg) -> None:

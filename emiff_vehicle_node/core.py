@@ -32,17 +32,20 @@ class FeatureMismatch(ValueError):
 
 
 def load_model(checkpoint: str, preset: str, device: str, fast: bool = False,
-               warm: bool = False) -> tuple[ModelConfig, VehicleHalf]:
+               warm: bool = False, bf16: bool = False) -> tuple[ModelConfig, VehicleHalf]:
     """Checkpoint ('' = the shipped one) -> (cfg, VehicleHalf in eval mode on device); preset '' = the checkpoint's.
-    fast: the exact fast path (emiff_core/model/accelerate.py); warm: run two dummy frames (vehicle-only and
+    fast: the exact fast path (emiff_core/model/accelerate.py), bf16: its conv-heavy modules in bf16 (not
+    exact); warm: run two dummy frames (vehicle-only and
     fused) so that the first real frame costs what every frame costs (and the fast path's traces are made)."""
     try:
         cfg, model = load_half_checkpoint(VehicleHalf, checkpoint, preset, device)
     except CheckpointError as e:
         raise SetupError(str(e)) from None
+    if bf16 and not fast:
+        raise SetupError("parameter bf16: needs fast:=true (the bf16 modules are part of the fast path)")
     if fast:
-        from emiff_core.model.accelerate import accelerate
-        model = accelerate(model)
+        from emiff_core.model.accelerate import FastOptions, accelerate
+        model = accelerate(model, FastOptions(bf16=bf16))
     if warm:
         warm_up(cfg, model)
     return cfg, model

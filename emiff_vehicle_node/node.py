@@ -36,7 +36,8 @@ FRAME_ID = "vehicle_lidar"
 # Pairing deadline check. Always on: cancelling a timer from a callback races with the multi-threaded
 # executor's wait ("timer is canceled" RCLError); an idle tick costs microseconds.
 TIMER_S = 0.01
-PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "fast": True, "max_age_ms": 200.0, "wait_ms": 300.0, "threads": 0,
+PARAMS = {"checkpoint": "", "preset": "", "device": "cpu", "fast": True, "bf16": False, "threads": 0,
+          "max_age_ms": 200.0, "wait_ms": 300.0,
           "sync_queue": 10, "image_topic": "/vehicle/camera/image/compressed",
           "camera_info_topic": "/vehicle/camera/camera_info", "camera_pose_topic": "/vehicle/camera/pose",
           "pose_topic": "/vehicle/pose", "feature_topic": "/infrastructure/emiff/feature",
@@ -48,8 +49,9 @@ class VehicleNode(Node):
         super().__init__(NAME)
         p = {k: self.declare_parameter(k, v).value for k, v in PARAMS.items()}
         self.threads = torch_threads(p["threads"])
-        self.worker = ModelThread(lambda: core.load_model(p["checkpoint"], p["preset"], p["device"], fast=p["fast"],
-                                                          warm=True), name="vehicle-model", threads=self.threads)
+        load = lambda: core.load_model(p["checkpoint"], p["preset"], p["device"], fast=p["fast"],  # noqa: E731
+                                       warm=True, bf16=p["bf16"])
+        self.worker = ModelThread(load, name="vehicle-model", threads=self.threads)
         self.cfg = self.worker.model[0]
         self.sync = ExactTimeSync(("image", "info", "cam_pose", "pose"), queue_size=p["sync_queue"])
         self.pairing = Pairing(p["max_age_ms"], p["wait_ms"])
@@ -63,7 +65,7 @@ class VehicleNode(Node):
                                 ("pose", PoseStamped, p["pose_topic"]), ("image", CompressedImage, p["image_topic"])):
             self.create_subscription(cls, topic, lambda msg, key=key: self.on_input(key, msg), SENSOR_SUB)
         self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} on {p['device']} "
-                               f"(fast {p['fast']}, {self.threads} threads), "
+                               f"(fast {p['fast']}, bf16 {p['bf16']}, {self.threads} threads), "
                                f"max_age_ms {p['max_age_ms']} wait_ms {p['wait_ms']}; -> {p['detections_topic']}")
 
     def on_input(self, key: str, msg) -> None:

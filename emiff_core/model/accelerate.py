@@ -144,18 +144,22 @@ def accelerate(half: nn.Module, opts: FastOptions = FastOptions()) -> nn.Module:
                 use_channels_last(child, 3)
             elif name in ("backbone", "neck", "encoder", "decoder", "mfc_v", "mfc_i", "ms_block"):
                 use_channels_last(child, 2)
+    skip: tuple[str, ...] = ()
     if opts.bf16:
-        from emiff_core.model.bf16 import use_bf16
+        from emiff_core.model.bf16 import BF16_MODULES, use_bf16
         use_bf16(half)
+        skip = BF16_MODULES     # oneDNN Graph rejects these bf16 graphs ("could not add op"): they stay eager
     if opts.jit:
         torch.jit.enable_onednn_fusion(True)
         names = _JIT[kind]
+        if names is None and opts.bf16:
+            names = ("encoder",)
         if names is None:
             whole = Traced(half)
             whole.cfg = half.cfg
             return whole
         for name in names:
             child = getattr(half, name, None)
-            if child is not None:
+            if child is not None and name not in skip:
                 setattr(half, name, Traced(child))
     return half

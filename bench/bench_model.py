@@ -2,6 +2,7 @@
 paper preset's MACs per module (meta device, nothing computed). Prints markdown tables.
 
     .venv/bin/python bench/bench_model.py [--presets lite tiny] [--threads 2] [--repeats 5]
+    .venv/bin/python bench/bench_model.py --fast [--presets lite paper] [--checkpoint CK] [--json]
 
 Each top-level module of the two halves runs on its own, with the inputs it received in a full forward
 of a batch-1 frame (eval mode, no grad): one warm-up call, then the median of --repeats calls. Peak memory
@@ -9,6 +10,13 @@ is the most CPU tensor memory allocated above the module's inputs while it runs 
 timeline). `vehicle.fuse` is point sampling of both sides plus the fusion (§6), not a module of its own.
 A batch-2 training step (forward, loss, backward) and a batch-1 `predict` (with NMS) are timed at the end.
 Timings on a shared machine vary; run it alone for numbers to quote.
+
+--fast: the exact fast path step by step (emiff_core/model/accelerate.py): eager, + BN folding,
++ channels_last, + jit trace/freeze (oneDNN Graph), and the not-exact bf16 option on top; per half, a
+batch-1 frame (vehicle: forward + predict with NMS), the variants interleaved round-robin over --repeats
+rounds; median ms, speed-up over eager and the max difference from eager (infrastructure: f_T; vehicle:
+boxes and scores after NMS, inf when the box count differs). Without --checkpoint a random model of the
+preset with a classifier shifted so that boxes come out.
 """
 from __future__ import annotations
 
@@ -113,13 +121,87 @@ def paper_macs() -> list[str]:
     return lines
 
 
+FAST_STEPS = ("eager", "+fold_bn", "+channels_last", "+jit", "+bf16 (not exact)")
+
+
+def fast_variants():
+    from emiff_core.model.accelerate import EAGER, FastOptions
+    return dict(zip(FAST_STEPS, (EAGER, FastOptions(channels_last=False, jit=False), FastOptions(jit=False),
+                                 FastOptions(), FastOptions(bf16=True))))
+
+
+def det_diff(a, b) -> float:
+    """Max |boxes| and |scores| difference of two Detections lists; inf when a frame's box count differs."""
+    d = 0.0
+    for x, y in zip(a, b):
+        if len(x) != len(y):
+            return float("inf")
+        if len(x):
+            d = max(d, float(abs(x.boxes - y.boxes).max()), float(abs(x.scores - y.scores).max()))
+    return d
+
+
+def bench_fast(preset: str, repeats: int, checkpoint: str | None) -> tuple[list[str], dict]:
+    from emiff_core.model.accelerate import accelerate
+    if checkpoint:
+        from emiff_core.infer import load_model
+        model = load_model(checkpoint, torch.device("cpu"))
+    else:
+        torch.manual_seed(0)
+        model = EmiffDetector(resolve(preset, score_thr=0.2)).eval()
+    cfg = model.cfg
+    batch = example_batch(cfg, 1)
+    with torch.no_grad():
+        f_T = model.infra(batch.inf_img)
+        if not checkpoint:     # shift the untrained classifier so that ~50 anchors pass score_thr
+            top = model.vehicle(batch.veh_img, batch.veh, f_T, batch.inf).cls.flatten().topk(50).values[-1]
+            model.vehicle.head.conv_cls.bias -= top - 1.0
+        variants = {}
+        for name, opts in fast_variants().items():
+            fi, fv = accelerate(model.infra, opts), accelerate(model.vehicle, opts)
+            variants[name] = (lambda fi=fi: fi(batch.inf_img),
+                              lambda fv=fv: fv.predict(batch.veh_img, batch.veh, f_T, batch.inf))
+        ref_f, ref_d = variants["eager"][0](), variants["eager"][1]()
+        diff = {n: (float((v[0]() - ref_f).abs().max()), det_diff(v[1](), ref_d)) for n, v in variants.items()}
+        ts = {(n, h): [] for n in variants for h in (0, 1)}
+        for _ in range(repeats):
+            for n, v in variants.items():
+                for h in (0, 1):
+                    t = time.perf_counter()
+                    v[h]()
+                    ts[(n, h)].append(time.perf_counter() - t)
+    med = {k: 1e3 * statistics.median(v) for k, v in ts.items()}
+    lines = [f"### fast path, {preset}: {torch.get_num_threads()} threads, batch 1, {repeats} rounds interleaved, "
+             f"{sum(len(d) for d in ref_d)} boxes", "",
+             "| step | infra ms | x eager | max diff f_T | vehicle ms (+NMS) | x eager | max diff boxes/scores |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for n in variants:
+        lines.append(f"| {n} | {med[(n, 0)]:.1f} | {med[('eager', 0)] / med[(n, 0)]:.2f} | {diff[n][0]:.2g} | "
+                     f"{med[(n, 1)]:.1f} | {med[('eager', 1)] / med[(n, 1)]:.2f} | {diff[n][1]:.2g} |")
+    out = {f"{preset}.{n}.{h}_ms": med[(n, i)] for n in variants for i, h in enumerate(("infra", "vehicle"))}
+    out.update({f"{preset}.{n}.max_diff": max(diff[n]) for n in variants})
+    return lines + [""], out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--presets", nargs="+", default=["lite", "tiny"])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--fast", action="store_true", help="the fast path step by step instead of the module table")
+    p.add_argument("--checkpoint", default=None, help="--fast: a checkpoint of the (single) preset to time")
+    p.add_argument("--json", action="store_true", help="--fast: end with one JSON line")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.fast:
+        res = {"threads": args.threads}
+        for preset in args.presets:
+            lines, out = bench_fast(preset, args.repeats, args.checkpoint)
+            print("\n".join(lines), flush=True)
+            res.update(out)
+        if args.json:
+            print(json.dumps(res))
+        return 0
     for preset in args.presets:
         print("\n".join(bench_preset(preset, args.repeats)), flush=True)
     print("\n".join(paper_macs()))

@@ -28,7 +28,7 @@ from .mca import MFC, mfs
 from .multiscale import MultiScaleBlock
 from .neck3d import ImVoxelNeck
 from .views import ViewBatch
-from .voxel import fuse_volumes, sample_view
+from .voxel import fuse_volumes, sample_mean, sample_view
 
 
 class VehicleHalf(nn.Module):
@@ -101,6 +101,10 @@ class VehicleHalf(nn.Module):
     def fuse(self, f_veh: Tensor | None, view_v: ViewBatch | None, f_inf: Tensor | None,
              view_i: ViewBatch | None, infra_valid: Tensor | None) -> Tensor:
         """Point-sample each side and fuse (§6): (B, C, X, Y, Z)."""
+        if (f_veh is not None and f_inf is not None and not self.cfg.mask_aware_fusion
+                and f_veh.shape == f_inf.shape):   # both views in one grid_sample, the same values (voxel.py)
+            keep = self._valid(infra_valid, f_inf.shape[0], f_inf.device)
+            return sample_mean([f_veh, f_inf], [view_v, view_i], self.cfg, 2, None if keep.all() else keep)
         vols, masks = [], []
         if f_veh is not None:
             vol, mask = sample_view(f_veh, view_v, self.cfg)         # (B, C, X, Y, Z), (B, 1, X, Y, Z)

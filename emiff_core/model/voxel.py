@@ -127,6 +127,33 @@ def sample_view(feat: Tensor, view: ViewBatch, cfg: ModelConfig) -> tuple[Tensor
     return vol, mask
 
 
+def sample_mean(feats: list[Tensor], views: list[ViewBatch], cfg: ModelConfig, n_views: int,
+                keep: Tensor | None = None) -> Tensor:
+    """The paper's fusion of several views at once: sample_view of each, summed and divided by n_views, as
+    fuse_volumes(mask_aware=False) does, with the same values bit for bit, but in one grid_sample over the
+    views stacked on the batch, the mean taken in the sampled (B, C, N) layout and no masks computed.
+
+    feats: per view (B, C, h, w), all the same shape; keep (B,) float: multiplies the last view (a missing
+    infrastructure view: 0), None = all kept. Returns (B, C, X, Y, Z), contiguous.
+    """
+    B, C, h, w = feats[0].shape
+    X, Y, Z = cfg.n_voxels
+    for f, v in zip(feats, views):
+        _check_view(f, v)
+    sdtype = torch.float64 if feats[0].dtype == torch.float64 else torch.float32
+    with full_precision(feats[0].device):
+        grids = [sampling_grid(v.to(f.device), cfg, sdtype)[0] for f, v in zip(feats, views)]   # (B, 1, N, 2)
+        s = F.grid_sample(torch.cat(feats).to(sdtype), torch.cat(grids), mode="nearest", padding_mode="zeros",
+                          align_corners=True).to(feats[0].dtype)               # (n*B, C, 1, N)
+    s = s.reshape(len(feats), B, C, Z * Y * X)
+    last = s[-1] if keep is None else s[-1] * keep.to(s.dtype)[:, None, None]
+    out = s[0].clone()
+    for part in list(s[1:-1]) + [last]:
+        out += part
+    out = out.div_(n_views).reshape(B, C, Z, Y, X)
+    return out.permute(0, 1, 4, 3, 2).contiguous()                             # (B, C, X, Y, Z)
+
+
 def fuse_volumes(vols: list[Tensor], masks: list[Tensor], mask_aware: bool,
                  n_views: int | None = None) -> Tensor:
     """Fuse the per-view volumes (each Tensor[B, C, X, Y, Z]) into one (B, C, X, Y, Z).

@@ -66,3 +66,20 @@ def test_head_decoding_under_bf16_autocast_equals_fp32():
         got = head.predict(out)[0]
     assert len(ref) > 0
     assert (got.boxes == ref.boxes).all() and (got.scores == ref.scores).all()
+
+
+def test_fused_two_view_sampling_is_bit_identical_to_the_per_view_path():
+    """sample_mean (one grid_sample, mean in the sampled layout) == sample_view per view + fuse_volumes."""
+    from emiff_core.model.voxel import fuse_volumes, sample_mean
+    torch.manual_seed(0)
+    feats = [torch.randn(2, 5, 32, 48), torch.randn(2, 5, 32, 48)]
+    v, i = make_view([K_VEH, K_VEH], [E_VEH, E_VEH], [False, True]), make_view([K_INF, K_INF], [E_INF, E_INF],
+                                                                               [True, False])
+    for keep in (None, torch.tensor([1.0, 0.0])):
+        vol_v, m_v = sample_view(feats[0], v, CFG)
+        vol_i, m_i = sample_view(feats[1], i, CFG)
+        if keep is not None:
+            vol_i = vol_i * keep[:, None, None, None, None]
+        want = fuse_volumes([vol_v, vol_i], [m_v, m_i], mask_aware=False, n_views=2)
+        got = sample_mean(feats, [v, i], CFG, 2, keep)
+        assert got.shape == want.shape and torch.equal(got, want)

@@ -111,3 +111,24 @@ def test_rotated_nms_edge_cases():
     assert rotated_nms(boxes, np.array([0.2, 0.9, 0.5]), 0.5).tolist() == [1, 2]
     with pytest.raises(ValueError, match="3 boxes but 2 scores"):
         rotated_nms(boxes, np.array([0.2, 0.9]), 0.5)
+
+
+def test_default_nms_equals_the_full_iou_matrix_path():
+    """upper_bev_iou (pairs i < j only) gives the same kept boxes as the full bev_iou matrix, and the same
+    IoU values on the pairs it fills."""
+    from emiff_core.geometry.iou import bev_iou
+    from emiff_core.model.nms import rotated_nms, upper_bev_iou
+    rng = np.random.default_rng(5)
+    n = 100
+    centres = rng.uniform([0, -20], [60, 20], (n // 5, 2)).repeat(5, 0) + rng.normal(0, 0.6, (n, 2))
+    boxes = np.c_[centres, np.full(n, -1.0), rng.uniform(3.5, 4.5, n), rng.uniform(1.6, 2.0, n),
+                  np.full(n, 1.5), rng.uniform(-3, 3, n)]
+    scores = rng.uniform(0, 1, n)
+    full, up = bev_iou(boxes, boxes), upper_bev_iou(boxes)
+    iu = np.triu_indices(n, 1)
+    assert np.array_equal(up[iu], full[iu]) and (up[iu] > 0).sum() > n
+    assert not up[np.tril_indices(n)].any()
+    for thr in (0.01, 0.1, 0.5):
+        want = rotated_nms(boxes, scores, thr, iou_fn=bev_iou)
+        assert np.array_equal(rotated_nms(boxes, scores, thr), want)
+        assert 0 < len(want) < n

@@ -92,12 +92,12 @@ def pair_inputs(bus: Bus, k: int):
 class Plain:
     """Both halves loaded and warmed up on this thread (fast as the nodes, and eager for exact_max_diff)."""
 
-    def __init__(self, ck, fast: bool, wire: str):
+    def __init__(self, ck, fast: bool, wire: str, threads: int):
         import torch
         from emiff_core.device import torch_threads
         from emiff_infra_node import core as ic
         from emiff_vehicle_node import core as vc
-        torch.set_num_threads(torch_threads(0))
+        torch.set_num_threads(torch_threads(threads))     # as many as each node
         self.ic, self.vc, self.wire = ic, vc, ic.parse_wire(wire, False)
         self.cfg, self.infra = ic.load_model(str(ck), "", "cpu", fast=fast, warm=True)
         _, self.vehicle = vc.load_model(str(ck), "", "cpu", fast=fast, warm=True)
@@ -142,10 +142,10 @@ def run(a, work: Path) -> dict:
     if len(bus.pairs) < n:
         raise SystemExit(f"{root}: {len(bus.pairs)} pairs, the two phases need {n} (2 x --pairs)")
     logs = {k: work / f"{k}.log" for k in ("infra", "vehicle")}
-    fast = str(a.fast).lower()
-    nodes = {"infra": start_node("infra", env, logs["infra"], {"checkpoint": ck, "wire": a.wire, "fast": fast}),
-             "vehicle": start_node("vehicle", env, logs["vehicle"], {"checkpoint": ck, "wait_ms": 60000.0, "fast": fast})}
-    plain = Plain(ck, a.fast, a.wire)
+    common = {"checkpoint": ck, "fast": str(a.fast).lower(), "threads": a.node_threads}
+    nodes = {"infra": start_node("infra", env, logs["infra"], {**common, "wire": a.wire}),
+             "vehicle": start_node("vehicle", env, logs["vehicle"], {**common, "wait_ms": 60000.0})}
+    plain = Plain(ck, a.fast, a.wire, a.node_threads)
     e2e = []
     try:
         for k, p in nodes.items():
@@ -229,11 +229,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--domain", type=int, default=57, help="ROS_DOMAIN_ID for this run (1..101)")
     p.add_argument("--fast", action=argparse.BooleanOptionalAction, default=True, help="the nodes' exact fast path")
     p.add_argument("--json", action="store_true", help="end with one JSON line of the headline numbers")
+    p.add_argument("--node-threads", type=int, default=0, help="the nodes' threads parameter (0: every core)")
     a = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="bench_nodes_") as d:
         out = run(a, Path(d))
     import torch
-    out.update(preset=a.preset, fast=a.fast, threads=torch.get_num_threads(), pairs=a.pairs)
+    out.update(preset=a.preset, fast=a.fast, threads=torch.get_num_threads(), pairs=a.pairs,
+               load_avg_1min=__import__("os").getloadavg()[0])
     if a.json:
         print(json.dumps(out))
     return 0

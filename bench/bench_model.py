@@ -141,7 +141,7 @@ def det_diff(a, b) -> float:
     return d
 
 
-def bench_fast(preset: str, repeats: int, checkpoint: str | None) -> tuple[list[str], dict]:
+def bench_fast(preset: str, repeats: int, checkpoint: str | None, steps=FAST_STEPS) -> tuple[list[str], dict]:
     from emiff_core.model.accelerate import accelerate
     if checkpoint:
         from emiff_core.infer import load_model
@@ -158,6 +158,8 @@ def bench_fast(preset: str, repeats: int, checkpoint: str | None) -> tuple[list[
             model.vehicle.head.conv_cls.bias -= top - 1.0
         variants = {}
         for name, opts in fast_variants().items():
+            if name not in steps and name != "eager":
+                continue
             fi, fv = accelerate(model.infra, opts), accelerate(model.vehicle, opts)
             variants[name] = (lambda fi=fi: fi(batch.inf_img),
                               lambda fv=fv: fv.predict(batch.veh_img, batch.veh, f_T, batch.inf))
@@ -191,12 +193,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fast", action="store_true", help="the fast path step by step instead of the module table")
     p.add_argument("--checkpoint", default=None, help="--fast: a checkpoint of the (single) preset to time")
     p.add_argument("--json", action="store_true", help="--fast: end with one JSON line")
+    p.add_argument("--steps", nargs="+", default=list(FAST_STEPS), choices=FAST_STEPS,
+                   help="--fast: which steps to time besides eager (paper: '+jit' '+bf16 (not exact)' keeps it short)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.fast:
         res = {"threads": args.threads}
         for preset in args.presets:
-            lines, out = bench_fast(preset, args.repeats, args.checkpoint)
+            lines, out = bench_fast(preset, args.repeats, args.checkpoint, args.steps)
             print("\n".join(lines), flush=True)
             res.update(out)
         if args.json:

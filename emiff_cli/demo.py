@@ -77,10 +77,14 @@ def check_checkpoint(checkpoint: str, preset: str):
 
 def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) -> list:
     from emiff_cli.launch import Proc
+    from emiff_core.device import cores_available
     from msg_codec.ros_env import ros_env
     from replay.convert import GT_BOXES, TOPIC_TYPES
     py, env = sys.executable, ros_env()
-    node = ["-p", f"device:={a.device}", "-p", f"fast:={str(a.fast).lower()}"]
+    # both nodes share this host's cores: half each (1 on 2 cores), so their thread teams never oversubscribe
+    # the cores (docs/realtime.md: 2 threads each were 3.5-6x slower than 1 each on a busy 2-core host)
+    threads = max(1, cores_available() // 2)
+    node = ["-p", f"device:={a.device}", "-p", f"fast:={str(a.fast).lower()}", "-p", f"threads:={threads}"]
     # empty strings are not passed: `-p x:=` parses as no value
     node += [arg for k in ("checkpoint", "preset") if getattr(a, k) for arg in ("-p", f"{k}:={getattr(a, k)}")]
     inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]

@@ -163,15 +163,17 @@ def bench_fast(preset: str, repeats: int, checkpoint: str | None, steps=FAST_STE
             fi, fv = accelerate(model.infra, opts), accelerate(model.vehicle, opts)
             variants[name] = (lambda fi=fi: fi(batch.inf_img),
                               lambda fv=fv: fv.predict(batch.veh_img, batch.veh, f_T, batch.inf))
-        ref_f, ref_d = variants["eager"][0](), variants["eager"][1]()
-        diff = {n: (float((v[0]() - ref_f).abs().max()), det_diff(v[1](), ref_d)) for n, v in variants.items()}
-        ts = {(n, h): [] for n in variants for h in (0, 1)}
+        last, ts = {}, {(n, h): [] for n in variants for h in (0, 1)}
+        for n, v in variants.items():       # warm-up (makes the fast path's traces), not timed
+            last[n] = [v[0](), v[1]()]
         for _ in range(repeats):
             for n, v in variants.items():
                 for h in (0, 1):
                     t = time.perf_counter()
-                    v[h]()
+                    last[n][h] = v[h]()
                     ts[(n, h)].append(time.perf_counter() - t)
+        ref_f, ref_d = last["eager"]
+        diff = {n: (float((o[0] - ref_f).abs().max()), det_diff(o[1], ref_d)) for n, o in last.items()}
     med = {k: 1e3 * statistics.median(v) for k, v in ts.items()}
     lines = [f"### fast path, {preset}: {torch.get_num_threads()} threads, batch 1, {repeats} rounds interleaved, "
              f"{sum(len(d) for d in ref_d)} boxes", "",

@@ -7,7 +7,8 @@
   3. jit: the conv-heavy modules (infrastructure: the whole half; vehicle: backbone, FPN, FC decoder,
      3D neck) traced and frozen per input shape, so oneDNN Graph can fuse conv+bias+add+ReLU. A module
      sees one input shape per camera, so a trace is made once (at warm-up) and reused. The vehicle half
-     as a whole does not trace (ViewBatch inputs, data-dependent NMS), hence per module;
+     as a whole does not trace (ViewBatch inputs, data-dependent NMS), hence per module. CPU only (not
+     tried on CUDA, where steps 1-2 apply);
   4. bf16 (off by default, NOT exact): the conv-heavy modules under CPU bf16 autocast, except the
      Conv3d whose oneDNN bf16 kernel is wrong (`bf16_safe_conv3d`). Geometry stays float32 anyway
      (voxel.py, head.py run with autocast off).
@@ -149,7 +150,8 @@ def accelerate(half: nn.Module, opts: FastOptions = FastOptions()) -> nn.Module:
         from emiff_core.model.bf16 import BF16_MODULES, use_bf16
         use_bf16(half)
         skip = BF16_MODULES     # oneDNN Graph rejects these bf16 graphs ("could not add op"): they stay eager
-    if opts.jit:
+    on_cpu = next(half.parameters()).device.type == "cpu"
+    if opts.jit and on_cpu:      # oneDNN Graph is a CPU backend; on CUDA the path is fold_bn + channels_last
         torch.jit.enable_onednn_fusion(True)
         names = _JIT[kind]
         if names is None and opts.bf16:

@@ -9,9 +9,9 @@
      sees one input shape per camera, so a trace is made once (at warm-up) and reused. The vehicle half
      as a whole does not trace (ViewBatch inputs, data-dependent NMS), hence per module. CPU only (not
      tried on CUDA, where steps 1-2 apply);
-  4. bf16 (off by default, NOT exact): the conv-heavy modules under CPU bf16 autocast, except the
-     Conv3d whose oneDNN bf16 kernel is wrong (`bf16_safe_conv3d`). Geometry stays float32 anyway
-     (voxel.py, head.py run with autocast off).
+  4. bf16 (off by default, NOT exact): the conv-heavy modules in bf16 (emiff_core/model/bf16.py), except
+     the Conv3d case whose oneDNN bf16 kernel is wrong (GuardedConv3d). Geometry stays float32 anyway
+     (voxel.py, head.py run with autocast off). These modules are then not traced.
 Each step's speed-up and max difference: bench/bench_model.py --fast. Offline inference (`emiff eval
 --checkpoint`, infer.py) and both nodes call this same function.
 """
@@ -35,10 +35,6 @@ class FastOptions:
     channels_last: bool = True
     jit: bool = True
     bf16: bool = False        # not exact: changes AP (docs/realtime.md); never on by default
-
-    @property
-    def exact(self) -> bool:
-        return not self.bf16
 
 
 EAGER = FastOptions(fold_bn=False, channels_last=False, jit=False)
@@ -68,10 +64,11 @@ def fold_bn(module: nn.Module) -> int:
     return n
 
 
-def _to_layout(fmt: torch.memory_format):
+def _to_layout(fmt: torch.memory_format, ndim: int):
+    """A forward pre-hook putting the module's ndim-dimensional tensor arguments in memory format fmt."""
     def hook(_mod, args):
-        return tuple(a.contiguous(memory_format=fmt) if isinstance(a, Tensor) and a.dim() == (5 if fmt is
-                     torch.channels_last_3d else 4) else a for a in args)
+        return tuple(a.contiguous(memory_format=fmt) if isinstance(a, Tensor) and a.dim() == ndim else a
+                     for a in args)
     return hook
 
 
@@ -81,7 +78,7 @@ def use_channels_last(module: nn.Module, dims: int) -> None:
     for m in module.modules():
         if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d) if dims == 2 else nn.Conv3d):
             m.weight.data = m.weight.data.contiguous(memory_format=fmt)
-    module.register_forward_pre_hook(_to_layout(fmt))
+    module.register_forward_pre_hook(_to_layout(fmt, dims + 2))
 
 
 class _Flat(nn.Module):

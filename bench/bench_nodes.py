@@ -76,15 +76,18 @@ def pair_inputs(bus: Bus, k: int):
     from rclpy.serialization import deserialize_message
     from emiff_infra_node.core import InfraInput
     from emiff_vehicle_node.core import VehicleInput
-    from msg_codec.camera import camera_info_arrays, pose_to_T
+    from msg_codec.camera import camera_info_arrays, camera_info_r, join_camera, pose_to_T
     from replay.mcap_io import msg_class
     m = {r.topic: deserialize_message(r.data, msg_class(r.type_name)) for r in bus.pairs[k]}
-    K_i, _, w, h = camera_info_arrays(m["/infrastructure/camera/camera_info"])
-    inf = InfraInput(bytes(m["/infrastructure/camera/image/compressed"].data), K_i, (w, h),
-                     pose_to_T(m["/infrastructure/camera/pose"]), bus.infra_stamp(k))
-    K_v, _, _, _ = camera_info_arrays(m["/vehicle/camera/camera_info"])
+    cam = {side: (m[f"/{side}/camera/camera_info"], pose_to_T(m[f"/{side}/camera/pose"]))
+           for side in ("infrastructure", "vehicle")}
+    T_cam = {side: join_camera(T, camera_info_r(info)) for side, (info, T) in cam.items()}   # as the nodes do
+    K_i, _, w, h = camera_info_arrays(cam["infrastructure"][0])
+    inf = InfraInput(bytes(m["/infrastructure/camera/image/compressed"].data), K_i, (w, h), T_cam["infrastructure"],
+                     bus.infra_stamp(k))
+    K_v = camera_info_arrays(cam["vehicle"][0])[0]
     stamp = next(r.log_time_ns for r in bus.pairs[k] if r.topic == "/vehicle/camera/image/compressed")
-    veh = VehicleInput(bytes(m["/vehicle/camera/image/compressed"].data), K_v, pose_to_T(m["/vehicle/camera/pose"]),
+    veh = VehicleInput(bytes(m["/vehicle/camera/image/compressed"].data), K_v, T_cam["vehicle"],
                        pose_to_T(m["/vehicle/pose"]), stamp)
     return inf, veh
 

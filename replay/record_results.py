@@ -10,20 +10,20 @@ with the pair's infrastructure stamp; 0 for a vehicle-only frame or when ab_from
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE
-from replay.convert import METADATA_PAIRS
+from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE
+from replay.pairs_meta import METADATA_PAIRS, PairRow, decode_pairs
 from replay.mcap_io import McapIOError, exact_cdr, iter_raw, msg_class, read_metadata
 
-DETECTIONS = "/vehicle/emiff/detections"
-FEATURE = "/infrastructure/emiff/feature"
-DIAGNOSTICS = "/diagnostics"
-VEHICLE_NODE, INFRA_NODE = "emiff_vehicle_node", "emiff_infra_node"
+if TYPE_CHECKING:   # the ROS message modules load only when a recording is read
+    from msg_codec.diagnostics import FrameDiagnostics
+
 
 
 class RecordResultsError(ValueError):
@@ -36,20 +36,20 @@ class FrameRecord:
     vehicle_id: str
     boxes: np.ndarray            # (N, 7) vehicle_lidar
     scores: np.ndarray           # (N,)
-    diag: dict[str, str] | None  # the vehicle node's /diagnostics values for this frame
+    diag: FrameDiagnostics | None  # the vehicle node's /diagnostics record for this frame
 
 
 @dataclass
 class Recording:
     frames: list[FrameRecord]                                    # detections in recorded order, first per stamp
     features: dict[int, tuple[int, int]] = field(default_factory=dict)   # stamp -> (payload B, message B)
-    infra_diag: list[dict[str, str]] = field(default_factory=list)
-    pairs: list[list] = field(default_factory=list)              # the emiff.pairs rows
+    infra_diag: list[FrameDiagnostics] = field(default_factory=list)
+    pairs: list[PairRow] = field(default_factory=list)           # the emiff.pairs rows
     duplicates: int = 0                                          # detections of a stamp seen before
     unknown: int = 0                                             # detections whose stamp is no pair's
 
 
-def pairs_table(path, pairs_from=None) -> list[list]:
+def pairs_table(path, pairs_from=None) -> list[PairRow]:
     """The emiff.pairs rows of `path`, else of `pairs_from`; RecordResultsError if neither has them."""
     for src in (path, pairs_from):
         if src is None:
@@ -57,11 +57,9 @@ def pairs_table(path, pairs_from=None) -> list[list]:
         meta = read_metadata(src).get(METADATA_PAIRS)
         if meta is not None:
             try:
-                rows = json.loads(meta["pairs"])
-                return [[int(r[0]), str(r[1]), str(r[2]), int(r[3])] for r in rows]
-            except (KeyError, ValueError, TypeError, IndexError) as e:
-                raise RecordResultsError(f"{src}: metadata {METADATA_PAIRS!r} is malformed ({e}); expected JSON "
-                                         "rows [vehicle_stamp_ns, vehicle_id, infra_id, infra_stamp_ns]") from None
+                return decode_pairs(meta, str(src))
+            except McapIOError as e:
+                raise RecordResultsError(str(e)) from None
     raise RecordResultsError(f"{path}: no {METADATA_PAIRS!r} metadata to map detection stamps to frame ids; "
                              "pass the converted input MCAP as pairs_from (emiff demo recordings carry it)")
 
@@ -69,22 +67,22 @@ def pairs_table(path, pairs_from=None) -> list[list]:
 def read_recording(path, pairs_from=None) -> Recording:
     """Detections, the nodes' diagnostics and the feature sizes of a recording."""
     from rclpy.serialization import deserialize_message
-    from msg_codec.diagnostics import diagnostic_values
+    from msg_codec.camera import stamp_to_ns
+    from msg_codec.diagnostics import INFRA_NODE, VEHICLE_NODE, read_frame_diagnostics
     from msg_codec.markers import marker_array_to_boxes
     rows = pairs_table(path, pairs_from)
-    ids = {r[0]: r[1] for r in rows}
+    ids = {r.vehicle_stamp_ns: r.vehicle_id for r in rows}
     rec, vdiag, seen = Recording([], pairs=rows), {}, set()
     for m in iter_raw(path, [DETECTIONS, FEATURE, DIAGNOSTICS]):
         msg = deserialize_message(m.data, msg_class(m.type_name))
         if m.topic == DIAGNOSTICS:
-            names = {s.name for s in msg.status}
-            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-            if VEHICLE_NODE in names:
-                vdiag.setdefault(stamp, diagnostic_values(msg, VEHICLE_NODE))
-            if INFRA_NODE in names:
-                rec.infra_diag.append(diagnostic_values(msg, INFRA_NODE))
+            v, i = read_frame_diagnostics(msg, VEHICLE_NODE), read_frame_diagnostics(msg, INFRA_NODE)
+            if v is not None:
+                vdiag.setdefault(v.stamp_ns, v)
+            if i is not None:
+                rec.infra_diag.append(i)
         elif m.topic == FEATURE:
-            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            stamp = stamp_to_ns(msg.header.stamp)
             rec.features.setdefault(stamp, (len(msg.data) - HEADER_SIZE - CRC_SIZE, len(exact_cdr(m.data, type(msg)))))
         else:
             boxes, scores, stamp = marker_array_to_boxes(msg)
@@ -102,8 +100,8 @@ def read_recording(path, pairs_from=None) -> Recording:
 
 def ab_cost(fr: FrameRecord, rec: Recording, infra_stamp: dict[int, int]) -> int:
     """Feature payload bytes used for this frame (0 when vehicle-only)."""
-    if fr.diag is not None and "feature_payload_bytes" in fr.diag:
-        return int(float(fr.diag["feature_payload_bytes"]))
+    if fr.diag is not None and "feature_payload_bytes" in fr.diag.values:
+        return fr.diag.feature_payload_bytes
     return rec.features.get(infra_stamp.get(fr.stamp_ns, -1), (0, 0))[0]
 
 
@@ -117,7 +115,7 @@ def mcap_to_results(mcap_path, out_dir, ab_from_features: bool = True, pairs_fro
     if not rec.frames:
         raise RecordResultsError(f"{mcap_path}: no {DETECTIONS} message with a known frame stamp "
                                  f"({rec.unknown} with unknown stamps)")
-    infra_stamp = {r[0]: r[3] for r in rec.pairs}
+    infra_stamp = {r.vehicle_stamp_ns: r.infra_stamp_ns for r in rec.pairs}
     out = Path(out_dir)
     for fr in rec.frames:
         ab = ab_cost(fr, rec, infra_stamp) if ab_from_features else 0

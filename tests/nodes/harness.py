@@ -16,14 +16,15 @@ from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
-from emiff_cli.launch import wait_for_line
+import numpy as np
+
+from msg_codec import topics
+from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE  # noqa: F401  (the tests import them from here)
 
 REPO = Path(__file__).resolve().parents[2]
-DETECTIONS, FEATURE, DIAGNOSTICS = "/vehicle/emiff/detections", "/infrastructure/emiff/feature", "/diagnostics"
-INFRA_INPUTS = ["/infrastructure/camera/image/compressed", "/infrastructure/camera/camera_info",
-                "/infrastructure/camera/pose"]
-VEHICLE_INPUTS = ["/vehicle/camera/image/compressed", "/vehicle/camera/camera_info", "/vehicle/camera/pose",
-                  "/vehicle/pose"]
+N_PAIRS, FRAMES_PER_SCENE, SEED = 10, 5, 11     # the session data set (conftest.py): two scenes of five pairs, far apart
+INFRA_INPUTS = [topics.INFRA_IMAGE, topics.INFRA_INFO, topics.INFRA_CAM_POSE]
+VEHICLE_INPUTS = [topics.VEHICLE_IMAGE, topics.VEHICLE_INFO, topics.VEHICLE_CAM_POSE, topics.VEHICLE_POSE]
 
 
 @dataclass
@@ -43,7 +44,8 @@ def pairs_of(mcap: Path) -> list[list]:
 
 
 class Bus:
-    def __init__(self, env: dict[str, str], mcap: Path | None = None):
+    def __init__(self, env: dict[str, str], mcap: Path | None = None, pub_qos=None):
+        """pub_qos: the QoS of the replay-topic publishers (default: what `emiff replay` offers)."""
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
@@ -58,7 +60,7 @@ class Bus:
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx, domain_id=int(env["ROS_DOMAIN_ID"]), signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("test_bus", context=self.ctx)
-        self.pubs = {t: self.node.create_publisher(msg_class(ty), t, REPLAY_PUB) for t, ty in TOPIC_TYPES.items()}
+        self.pubs = {t: self.node.create_publisher(msg_class(ty), t, pub_qos or REPLAY_PUB) for t, ty in TOPIC_TYPES.items()}
         self.feature_pub = self.node.create_publisher(CompressedImage, FEATURE, FEAT_QOS)
         self.cond = threading.Condition()
         self.got: dict[str, list[Received]] = defaultdict(list)
@@ -150,12 +152,28 @@ def vehicle_diag(r: Received) -> dict[str, str]:
     return diagnostic_values(r.msg, "emiff_vehicle_node")
 
 
-def start_node(kind: str, env: dict[str, str], log: Path, params: dict) -> subprocess.Popen:
-    """`python -m emiff_{kind}_node --ros-args -p k:=v ...`, stdout+stderr to `log`, its own session."""
+def start_node(kind: str, env: dict[str, str], log: Path, params: dict, ros_args: tuple[str, ...] = ()) -> subprocess.Popen:
+    """`python -m emiff_{kind}_node --ros-args [ros_args] -p k:=v ...`, stdout+stderr to `log`, its own session.
+    The nodes read RELIABLE here unless `sensor_qos` is given: a test publishes each input once and counts on
+    it (a BEST_EFFORT reader drops what arrives before it has matched the writer; tests/nodes/test_deploy.py)."""
+    params = {"sensor_qos": "reliable", **params}
     args = [a for k, v in params.items() for a in ("-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}")]
     with open(log, "ab") as out:
-        return subprocess.Popen([sys.executable, "-m", f"emiff_{kind}_node", "--ros-args", *args], env=env,
+        return subprocess.Popen([sys.executable, "-m", f"emiff_{kind}_node", "--ros-args", *ros_args, *args], env=env,
                                 cwd=REPO, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def wait_for_line(path: Path, text: str, timeout_s: float, alive=None) -> bool:
+    """True once `text` appears in the log file `path` (a child's readiness line), False on timeout or when
+    `alive()` turns False."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if Path(path).is_file() and text in Path(path).read_text(errors="replace"):
+            return True
+        if alive is not None and not alive():
+            return False
+        time.sleep(0.1)   # polling a log file: the child gives no other signal
+    return False
 
 
 def wait_ready(proc: subprocess.Popen, log: Path, timeout_s: float = 120.0) -> None:
@@ -173,3 +191,12 @@ def stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
         proc.kill()
         proc.wait()
         raise AssertionError(f"pid {proc.pid} ignored SIGINT for {timeout_s} s")
+
+
+def assert_same_boxes(got_boxes: np.ndarray, got_scores: np.ndarray, want, what: str) -> None:
+    """Online (from the MarkerArray) vs offline Detections: same count, order, boxes within 1e-4."""
+    assert len(got_scores) == len(want.scores), f"{what}: {len(got_scores)} boxes online, {len(want.scores)} offline"
+    np.testing.assert_allclose(got_boxes[:, :6], want.boxes[:, :6], atol=1e-4, err_msg=what)
+    dyaw = (got_boxes[:, 6] - want.boxes[:, 6] + np.pi) % (2 * np.pi) - np.pi   # markers wrap yaw to [-pi, pi)
+    np.testing.assert_allclose(dyaw, 0.0, atol=1e-4, err_msg=f"{what}: yaw")
+    np.testing.assert_allclose(got_scores, want.scores, atol=1e-4, err_msg=what)

@@ -5,19 +5,20 @@ from __future__ import annotations
 
 import sys
 
-import pytest
 
 from emiff_cli.launch import Launcher, Proc
 from msg_codec.markers import marker_array_to_boxes
 from replay.convert import GT_BOXES, TOPIC_TYPES
-from tests.nodes.conftest import assert_same_boxes
-from tests.nodes.harness import DETECTIONS, DIAGNOSTICS, Bus, start_node, stop, vehicle_diag, wait_ready
+from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, Bus, assert_same_boxes, start_node, stop, vehicle_diag,
+                                 wait_ready)
 
-pytestmark = pytest.mark.ros
 WIRE = "int8-per-channel"
 
 
 def test_lockstep_online_equals_offline(ros_domain, tiny_set, tmp_path):
+    import numpy as np
+    # a non-rigid infrastructure camera, as released: it travels as pose + CameraInfo r (docs/dataset.md)
+    assert all(abs(np.linalg.det(p.E_i[:3, :3]) - 0.81) < 1e-3 for p in tiny_set.pairs)
     bus = Bus(ros_domain)  # listens only: detections and diagnostics
     ck = str(tiny_set.checkpoint)
     inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]

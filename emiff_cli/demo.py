@@ -22,10 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
+from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE
+
 DEMO_SEED = 2027                 # the shipped checkpoint trains on other seeds (emiff_core/checkpoints/MAKING.md)
 DEMO_PAIRS, DEMO_FRAMES_PER_SCENE = 60, 10    # 6 scenes: the val split gets one (replay/synthetic/layout.py)
 CACHE = Path(os.environ.get("EMIFF_CACHE", Path.home() / ".cache" / "emiff"))
-DETECTIONS, FEATURE, DIAGNOSTICS = "/vehicle/emiff/detections", "/infrastructure/emiff/feature", "/diagnostics"
 REPLAY_RATE = 1000.0             # lock-step paces the replay; gaps between scenes/batches are not waited out
 WAIT_MS = 60_000.0               # lock-step: every frame waits for its own feature (online == offline)
 
@@ -38,6 +39,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="", help="must match the checkpoint's (default: the checkpoint's)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     p.add_argument("--wire", default="fp32", help="fp32 (paper), fp16, int8-per-tensor, int8-per-channel")
+    p.add_argument("--fast", action=argparse.BooleanOptionalAction, default=True,
+                   help="the nodes' exact fast path (equal to eager within 1e-4; default on)")
     p.add_argument("--out", type=Path, default=Path("emiff_demo"), help="output folder (default ./emiff_demo)")
     p.add_argument("--frames", type=int, default=10, help="vehicle frames to replay, 0 = the whole split (default 10)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object on the last line")
@@ -79,10 +82,17 @@ def check_checkpoint(checkpoint: str, preset: str):
 
 def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) -> list:
     from emiff_cli.launch import Proc
+    from emiff_core.device import cores_available
     from msg_codec.ros_env import ros_env
     from replay.convert import GT_BOXES, TOPIC_TYPES
     py, env = sys.executable, ros_env()
-    node = ["-p", f"device:={a.device}"]        # empty strings are not passed: `-p x:=` parses as no value
+    # both nodes share this host's cores: half each (1 on 2 cores), so their thread teams never oversubscribe
+    # the cores (docs/realtime.md: 2 threads each were 2.4-6x slower than 1 each on a busy 2-core host).
+    # lock-step: every frame must arrive, so the nodes read the replay RELIABLE (their default, best_effort,
+    # is for camera drivers that publish with the sensor-data QoS)
+    threads = max(1, cores_available() // 2)
+    node = ["-p", f"device:={a.device}", "-p", "sensor_qos:=reliable", "-p", f"fast:={str(a.fast).lower()}",
+            "-p", f"threads:={threads}"]  # `-p x:=` (empty) parses as no value
     node += [arg for k in ("checkpoint", "preset") if getattr(a, k) for arg in ("-p", f"{k}:={getattr(a, k)}")]
     inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
     record = [FEATURE, DETECTIONS, DIAGNOSTICS, *inputs, GT_BOXES]
@@ -104,11 +114,16 @@ def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) ->
 
 def finalize_recording(rec_path: Path, input_mcap: Path, out_mcap: Path, args_meta: dict[str, str]) -> None:
     """OUT/demo.mcap = the recording (exact CDR lengths) + the pair ids, so `emiff eval --mcap` can score it."""
-    from replay.convert import METADATA_PAIRS
-    from replay.mcap_io import McapWriter, exact_cdr, iter_raw, msg_class, read_metadata
+    from replay.convert import METADATA_PAIRS, TF_TYPE
+    from replay.mcap_io import McapWriter, exact_cdr, iter_raw, msg_class, read_metadata, read_summary
     classes: dict[str, type] = {}
     with McapWriter(out_mcap, library="emiff demo") as w:
+        for c in read_summary(rec_path).channels:   # the recorded offered QoS (and TF channels) carried over
+            w.channel(c.topic, c.type_name, c.offered_qos)
         for m in iter_raw(rec_path):
+            if m.type_name == TF_TYPE:   # written by the recorder itself (no rclpy class): already exact
+                w.write(m.topic, m.type_name, m.data, m.log_time_ns, m.publish_time_ns)
+                continue
             cls = classes.setdefault(m.type_name, msg_class(m.type_name))
             w.write(m.topic, m.type_name, exact_cdr(m.data, cls), m.log_time_ns, m.publish_time_ns)
         w.add_metadata(METADATA_PAIRS, read_metadata(input_mcap)[METADATA_PAIRS])
@@ -127,16 +142,16 @@ def summarize(mcap: Path, pairs, results_dir: Path) -> tuple[dict, object]:
     from emiff_core.results import read_results
     from replay.record_results import mcap_to_results, read_recording
     rec = read_recording(mcap)
-    vd = [f.diag or {} for f in rec.frames]
-    fused = sum(d.get("fused") == "1" for d in vd)
-    lat = {f"vehicle.{k}": _pct([float(d[k]) for d in vd if k in d])
+    vd = [f.diag.timings_ms for f in rec.frames if f.diag is not None]
+    fused = sum(f.diag is not None and f.diag.fused for f in rec.frames)
+    lat = {f"vehicle.{k}": _pct([d[k] for d in vd if k in d])
            for k in ("decode_ms", "prepare_ms", "model_ms", "frame_ms", "waited_ms")}
-    lat.update({f"infra.{k}": _pct([float(d[k]) for d in rec.infra_diag if k in d])
+    lat.update({f"infra.{k}": _pct([d.timings_ms[k] for d in rec.infra_diag if k in d.timings_ms])
                 for k in ("decode_ms", "prepare_ms", "model_ms", "encode_ms", "frame_ms")})
     feats = list(rec.features.values())
     res, _, _, _ = score(pairs, read_results(mcap_to_results(mcap, results_dir)), "dair")
-    last = vd[-1] if vd else {}
-    counted = {k: int(float(last.get(k, 0))) for k in ("frames_dropped", "frames_failed", "bad_features")}
+    diags = [f.diag for f in rec.frames if f.diag is not None]
+    counted = {k: diags[-1].count(k) if diags else 0 for k in ("frames_dropped", "frames_failed", "bad_features")}
     return {"frames": len(rec.frames), "fused": fused, "vehicle_only": len(rec.frames) - fused, **counted,
             "feature_payload_bytes": float(np.mean([f[0] for f in feats])) if feats else 0.0,
             "feature_message_bytes": float(np.mean([f[1] for f in feats])) if feats else 0.0,

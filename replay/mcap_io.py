@@ -46,11 +46,6 @@ def msg_class(type_name: str) -> type:
     return cls
 
 
-def type_name_of(cls: type) -> str:
-    """The rclpy message class -> 'pkg/msg/Type' (its module is `pkg.msg._type`)."""
-    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
-
-
 def message_stamp_ns(msg) -> int | None:
     """The stamp a message carries: header.stamp, or the first marker's for a MarkerArray (detections and
     GT have no top-level header, ARCHITECTURE.md §3); None if it has neither."""
@@ -60,7 +55,8 @@ def message_stamp_ns(msg) -> int | None:
         header = markers[0].header if markers else None
     if header is None or not hasattr(header, "stamp"):
         return None
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+    from msg_codec.camera import stamp_to_ns   # ROS message modules: loaded once a message is in hand
+    return stamp_to_ns(header.stamp)
 
 
 def exact_cdr(data: bytes, cls: type, msg=None) -> bytes:
@@ -111,8 +107,10 @@ class McapWriter:
         self.flush_s = flush_s
         self._unflushed_since: float | None = None  # monotonic time of the oldest message not yet on disk
 
-    def channel(self, topic: str, type_name: str) -> int:
-        """Channel id of `topic`, registering its schema (once per type) and the channel on first use."""
+    def channel(self, topic: str, type_name: str, offered_qos: str | None = None) -> int:
+        """Channel id of `topic`, registering its schema (once per type) and the channel on first use, with
+        the publishers' QoS as rosbag2 stores it (channel metadata `offered_qos_profiles`, msg_codec/qos.py
+        text; default: what `emiff replay` offers)."""
         known = self._channels.get(topic)
         if known is not None:
             if known[1] != type_name:
@@ -122,7 +120,11 @@ class McapWriter:
             text = self._schema_text(type_name)
             self._schemas[type_name] = self._writer.register_schema(
                 name=type_name, encoding="ros2msg", data=text.encode("utf-8"))
-        cid = self._writer.register_channel(topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name])
+        if offered_qos is None:
+            from msg_codec.qos import REPLAY_PUB, offered_qos_text
+            offered_qos = offered_qos_text([REPLAY_PUB])
+        cid = self._writer.register_channel(topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name],
+                                            metadata={"offered_qos_profiles": offered_qos})
         self._channels[topic] = (cid, type_name)
         return cid
 
@@ -207,6 +209,7 @@ class ChannelInfo:
     topic: str
     type_name: str
     count: int
+    offered_qos: str | None = None     # channel metadata `offered_qos_profiles` (rosbag2's YAML), if any
 
 
 @dataclass(frozen=True)
@@ -218,6 +221,9 @@ class McapSummary:
 
     def topic_types(self) -> dict[str, str]:
         return {c.topic: c.type_name for c in self.channels}
+
+    def offered_qos(self) -> dict[str, str | None]:
+        return {c.topic: c.offered_qos for c in self.channels}
 
 
 def _walk(path, w=None, chunks: bool = True):
@@ -254,7 +260,8 @@ def read_summary(path: str | os.PathLike) -> McapSummary:
         if ch.message_encoding != "cdr" or schema is None or schema.encoding != "ros2msg":
             raise McapIOError(f"{path}: channel {ch.topic} is {ch.message_encoding}/"
                               f"{schema.encoding if schema else 'no schema'}, expected cdr/ros2msg")
-        channels.append(ChannelInfo(ch.topic, schema.name, int(counts.get(cid, 0))))
+        channels.append(ChannelInfo(ch.topic, schema.name, int(counts.get(cid, 0)),
+                                    (ch.metadata or {}).get("offered_qos_profiles")))
     return McapSummary(channels, int(t0 or 0), int(t1 or 0), w.note)
 
 

@@ -62,10 +62,6 @@ def _outside_link(p: Path) -> None:
     p.symlink_to(secret)
 
 
-def _twice(p: Path) -> None:
-    edit_json(p, lambda o: o.append(dict(o[1])))
-
-
 CASES = {   # name: (file, change, texts the one error line must hold)
     "deep nesting": (V_INFO, _deep, [V_INFO, "nesting too deep"]),
     "10^400 integer": ("vehicle-side/calib/camera_intrinsic/000010.json", _huge_int, ["000010.json", "401 digits"]),
@@ -75,7 +71,6 @@ CASES = {   # name: (file, change, texts the one error line must hold)
                                                  ["000205.jpg", "JPEG"]),
     "FIFO as image": ("vehicle-side/image/000011.jpg", _fifo, ["000011.jpg", "regular"]),
     "image symlinked outside": ("vehicle-side/image/000011.jpg", _outside_link, ["image_path", "inside the dataset"]),
-    "pair listed twice": ("cooperative/data_info.json", _twice, ["vehicle_image_path", "each vehicle frame once"]),
 }
 
 

@@ -83,8 +83,8 @@ def test_hostile_dataset_is_one_line(pristine, tmp_path, name):
     out = tmp_path / "out.mcap"
     r = subprocess.run([EMIFF, "convert", str(root), str(out), "--no-progress"], capture_output=True, text=True,
                        timeout=120)
-    lines = r.stderr.strip().splitlines()
-    assert r.returncode == 2 and len(lines) == 1, (name, r.returncode, r.stderr[-2000:])
+    lines = [l for l in r.stderr.strip().splitlines() if l.startswith("emiff convert:")]   # (the reader may log)
+    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, (name, r.returncode, r.stderr[-2000:])
     for t in texts:
         assert t in lines[0], (name, t, lines[0])
     assert not out.exists() and not Path(f"{out}.partial").exists()

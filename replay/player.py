@@ -20,6 +20,7 @@ other host measure latency against them, while messages of one frame keep equal 
 """
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections import Counter, deque

@@ -27,7 +27,7 @@ def dair(tmp_path_factory):
 
 def one_line_exit_2(args: list[str], text: str, env=None) -> None:
     r = subprocess.run([EMIFF, *args], capture_output=True, text=True, timeout=300, env=env)
-    lines = r.stderr.strip().splitlines()
+    lines = [l for l in r.stderr.strip().splitlines() if not l.startswith("[INFO]")]   # rclpy's own log lines
     assert r.returncode == 2 and len(lines) == 1 and text in lines[0], (args, r.returncode, r.stderr[-2000:])
 
 

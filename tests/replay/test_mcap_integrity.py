@@ -97,16 +97,18 @@ def test_record_killed_with_sigkill_is_recovered(ros_domain, tmp_path):
         bus.close()
         log.close()
     assert not out.exists() and partial.is_file()
+    total = count_messages(partial)          # the poses, and whatever else the recorder writes with them (TF)
     replay = run(["replay", str(partial), "--wait-subscribers", "0", "--rate", "1000"], ros_domain)
     assert replay.returncode == 0, replay.stderr
-    assert f"recovered {n} messages" in replay.stderr, replay.stderr
+    assert total >= n and f"recovered {total} messages" in replay.stderr, replay.stderr
     assert f"{POSE}" in replay.stdout and f" {n}" in replay.stdout.split(POSE)[1].splitlines()[0], replay.stdout
     fixed = tmp_path / "fixed.mcap"
     r = run(["recover", str(partial), str(fixed)])
-    assert r.returncode == 0 and f"messages={n}" in r.stdout and f"recovered {n} messages" in r.stderr, r.stderr
+    assert r.returncode == 0 and f"messages={total}" in r.stdout and f"recovered {total} messages" in r.stderr, r.stderr
     with open(fixed, "rb") as f:                         # mcap's own reader: a finalised file with a summary
         summary = make_reader(f).get_summary()
-    assert summary.statistics.message_count == n
+    assert summary.statistics.message_count == total
+    assert summary.statistics.channel_message_counts[next(c.id for c in summary.channels.values() if c.topic == POSE)] == n
 
 
 def write_killed_recording(dair, tmp_path: Path, compressed: bool = True) -> Path:
@@ -139,7 +141,7 @@ def test_eval_scores_a_recording_without_summary(dair, tmp_path):
     r = run(["eval", "--mcap", str(partial), "--data", str(dair[0]), "--split", "all", "--out", str(tmp_path / "res")])
     assert r.returncode == 0, r.stderr
     assert "recovered 3 messages" in r.stderr, r.stderr
-    assert "3 result files" in r.stdout, r.stdout
+    assert "3 recorded frames" in r.stdout, r.stdout
     fixed = tmp_path / "fixed.mcap"                       # the same table as the recovered, finalised copy's
     assert run(["recover", str(partial), str(fixed)]).returncode == 0
     r2 = run(["eval", "--mcap", str(fixed), "--data", str(dair[0]), "--split", "all", "--out", str(tmp_path / "r2")])
@@ -168,7 +170,7 @@ def test_corrupt_files_are_refused_before_anything_is_published(ros_domain, dair
     for path, expect in ((flipped, f"Chunk record at offset {o}"), (length, f"CHUNK record at offset {o}"),
                          (tiny, "no complete message")):
         r = run(["replay", str(path), "--wait-subscribers", "0"], ros_domain)
-        lines = r.stderr.strip().splitlines()
+        lines = [l for l in r.stderr.strip().splitlines() if not l.startswith("[INFO]")]
         assert r.returncode == 2 and len(lines) == 1, (path.name, r.stderr)
         assert str(path) in lines[0] and expect.lower() in lines[0].lower(), (path.name, lines[0])
         assert "replay summary" not in r.stdout and "Traceback" not in r.stderr, r.stdout

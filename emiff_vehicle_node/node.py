@@ -24,6 +24,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from sensor_msgs.msg import CameraInfo, CompressedImage
 from visualization_msgs.msg import MarkerArray
 
@@ -44,6 +45,7 @@ from msg_codec.rate_log import RateLimitedLog
 NAME = "emiff_vehicle_node"
 # Pairing deadline check (and the model thread's health). Always on; an idle tick costs microseconds.
 TIMER_S = 0.01
+INPUT_DEPTH = 100   # samples each camera / pose subscription holds (10 s of frames at 10 Hz)
 JOBS_MAX = 8   # frames queued for the model thread; beyond, a frame is dropped (counted): bounded memory and latency
 TOPICS = {"image": "vehicle/camera/image/compressed", "info": "vehicle/camera/camera_info",
           "cam_pose": "vehicle/camera/pose", "pose": "vehicle/pose", "feature": "infrastructure/emiff/feature",
@@ -96,7 +98,9 @@ class VehicleNode(Node):
         self.diag = self.create_publisher(DiagnosticArray, TOPICS["diagnostics"], DIAGNOSTICS)
         self.create_timer(TIMER_S, self.tick)
         self.create_subscription(CompressedImage, TOPICS["feature"], self.on_feature, FEATURE)
-        sensor = SENSOR_QOS[p["sensor_qos"]]
+        base = SENSOR_QOS[p["sensor_qos"]]   # a burst is held in the readers, not overwritten there (INPUT_DEPTH)
+        sensor = QoSProfile(history=base.history, depth=INPUT_DEPTH, reliability=base.reliability,
+                            durability=base.durability)
         for key, cls, cb in (("pose", PoseStamped, self.on_pose), ("cam_pose", PoseStamped, self.on_camera_pose),
                              ("info", CameraInfo, self.on_info), ("image", CompressedImage, self.on_image)):
             events = SubscriptionEventCallbacks(message_lost=lambda info, key=key: self.on_lost(key, info))

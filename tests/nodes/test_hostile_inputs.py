@@ -84,11 +84,13 @@ def test_vehicle_node_reports_failed_frames_as_errors(ros_domain, tiny_set, tmp_
         bus.close()
     assert rc == 0
     levels = [r.msg.status[0].level for r in diags[:3]]
-    assert levels == [b"\x02", b"\x02", b"\x01"], levels           # ERROR, ERROR, then a vehicle-only WARN
+    assert levels == [b"\x02", b"\x01", b"\x01"], levels           # ERROR, then vehicle-only WARNs
     last = vehicle_diag(diags[2])
-    assert last["frames_failed"] == "2" and last["frames_vehicle_only"] == "1", last
-    assert "ImageError" in vehicle_diag(diags[0])["error"] and "pose position" in vehicle_diag(diags[1])["error"]
-    assert [len(d.msg.markers) for d in dets[:2]] == [1, 1]        # the DELETEALL marker only: no boxes
+    # the 1e308 pose is refused as an input (one line); frame 1 then takes its pose from the buffer's neighbours
+    assert last["frames_failed"] == "1" and last["bad_inputs"] == "1" and last["frames_vehicle_only"] == "2", last
+    assert "ImageError" in vehicle_diag(diags[0])["error"]
+    assert len(dets[0].msg.markers) == 1                            # the DELETEALL marker only: no boxes
+    assert any("pose position" in l and "[ERROR]" in l for l in log.read_text().splitlines())
     assert "Traceback" not in log.read_text()
 
 

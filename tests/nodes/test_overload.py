@@ -26,7 +26,8 @@ def publish_at(bus: Bus, msgs: list, stamp_ns: int) -> None:
 
 def test_every_frame_of_a_burst_is_answered_or_counted(ros_domain, tiny_set, tmp_path):
     log = tmp_path / "vehicle.log"
-    vehicle = start_node("vehicle", ros_domain, log, {"checkpoint": str(tiny_set.checkpoint), "wait_ms": 0.0})
+    vehicle = start_node("vehicle", ros_domain, log, {"checkpoint": str(tiny_set.checkpoint), "wait_ms": 0.0,
+                                                      "sensor_qos": "reliable"})
     bus = Bus(ros_domain, tiny_set.mcap)
     msgs = frame_msgs(bus)
     base = 1_700_000_000 * 10**9

@@ -195,7 +195,8 @@ class Run:
             while time.time_ns() < self.start_at_ns and not L.stop.is_set():
                 time.sleep(0.01)
             self.mark("start")
-            deadline = time.monotonic() + (a.timeout or 120 + 3 * self.n_frames)
+            limit_s = a.timeout or 120 + 3 * self.n_frames
+            deadline = time.monotonic() + limit_s
             rec_v = recorders[1]
             window_end = self.start_at_ns + self.span_ns + int(WINDOW_DRAIN_S * 1e9)
             while not L.stop.is_set() and time.monotonic() < deadline:
@@ -210,7 +211,7 @@ class Run:
             if L.stop.is_set():
                 raise KeyboardInterrupt
             if rec_v.popen.poll() is None:
-                self.log(f"timed out after {deadline:.0f} s before {self.n_frames} detections; stopping")
+                self.log(f"timed out after {limit_s:.0f} s before {self.n_frames} detections; stopping")
             self.mark("end")
             self.marks.setdefault("window", self.marks["end"])
         finally:

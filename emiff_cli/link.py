@@ -176,16 +176,18 @@ class Run:
         a, out = self.a, self.out
         first, recorders = host_procs(a, self.hosts, out, env)
         self.launcher = L = Launcher(first + recorders, on_event=self.log)
-        old = {s: signal.signal(s, L._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        old = {s: signal.signal(s, lambda *_: L.stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             L.start(first[0])
             if not wait_for_line(first[0].log, "capturing on", 60, L.stop, lambda: first[0].popen.poll() is None):
+                self.interrupted(L)
                 raise DemoError(f"the packet capture did not start; see {first[0].log}")
             self.mark("setup")
             for proc in first[1:] + recorders:
                 L.start(proc)
             for proc in first[1:]:
                 if not wait_for_line(proc.log, "ready:", 600, L.stop, lambda p=proc: p.popen.poll() is None):
+                    self.interrupted(L)
                     raise DemoError(f"{proc.name} node did not get ready; see {proc.log}")
             self.start_at_ns = time.time_ns() + int(REPLAY_LEAD_S * 1e9)
             replays = replay_procs(a, self.hosts, out, env, self.start_at_ns, self.n_frames)
@@ -195,29 +197,37 @@ class Run:
             while time.time_ns() < self.start_at_ns and not L.stop.is_set():
                 time.sleep(0.01)
             self.mark("start")
-            limit_s = a.timeout or 120 + 3 * self.n_frames
-            deadline = time.monotonic() + limit_s
-            rec_v = recorders[1]
-            window_end = self.start_at_ns + self.span_ns + int(WINDOW_DRAIN_S * 1e9)
-            while not L.stop.is_set() and time.monotonic() < deadline:
-                if "window" not in self.marks and time.time_ns() >= window_end:
-                    self.mark("window")
-                failed = [p.name for p in L.procs if p.popen.poll() not in (None, 0)]
-                if failed:
-                    raise DemoError(f"{', '.join(failed)} failed; see the logs in {out / 'logs'}")
-                if rec_v.popen.poll() == 0:
-                    break
-                time.sleep(0.1)
-            if L.stop.is_set():
-                raise KeyboardInterrupt
-            if rec_v.popen.poll() is None:
-                self.log(f"timed out after {limit_s:.0f} s before {self.n_frames} detections; stopping")
+            self.wait_for_end(L, recorders[1])
             self.mark("end")
             self.marks.setdefault("window", self.marks["end"])
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
         return L.shutdown()
+
+    @staticmethod
+    def interrupted(L: Launcher) -> None:
+        if L.stop.is_set():        # Ctrl-C / SIGTERM, not a failure
+            raise KeyboardInterrupt
+
+    def wait_for_end(self, L: Launcher, rec_v: Proc) -> None:
+        """Until the vehicle recorder has every frame's diagnostics (or the time limit); marks the window's end.
+        KeyboardInterrupt on Ctrl-C/SIGTERM, DemoError when a process fails."""
+        limit_s = self.a.timeout or 120 + 3 * self.n_frames
+        deadline = time.monotonic() + limit_s
+        window_end = self.start_at_ns + self.span_ns + int(WINDOW_DRAIN_S * 1e9)
+        while not L.stop.is_set() and time.monotonic() < deadline:
+            if "window" not in self.marks and time.time_ns() >= window_end:
+                self.mark("window")
+            failed = [p.name for p in L.procs if p.popen.poll() not in (None, 0)]
+            if failed:
+                raise DemoError(f"{', '.join(failed)} failed; see the logs in {self.out / 'logs'}")
+            if rec_v.popen.poll() == 0:
+                break
+            time.sleep(0.1)
+        self.interrupted(L)
+        if rec_v.popen.poll() is None:
+            self.log(f"timed out after {limit_s:.0f} s before {self.n_frames} detections; stopping")
 
     def execute(self, env: dict) -> tuple[dict, dict]:
         """(exit codes, left_behind); teardown in every case."""

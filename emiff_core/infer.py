@@ -19,12 +19,24 @@ from emiff_core.device import pick_device
 from emiff_core.model.detections import Detections
 from emiff_core.model.detector import EmiffDetector
 
-def load_model(checkpoint, device: torch.device, wire: str | None = None) -> EmiffDetector:
-    """A detector from a checkpoint (weights_only), in eval mode on `device`. checkpoint None: the shipped default."""
+def load_model(checkpoint, device: torch.device, wire: str | None = None, fast: bool = False,
+               bf16: bool = False) -> EmiffDetector:
+    """A detector from a checkpoint (weights_only), in eval mode on `device`. checkpoint None: the shipped default.
+    fast: both halves through the exact fast path the nodes run (emiff_core/model/accelerate.py); bf16 (with
+    fast): the conv-heavy modules in bf16, not exact (emiff_core/model/bf16.py)."""
     cfg, state, _ = load_checkpoint(checkpoint)
     model = EmiffDetector(cfg, wire=wire)
     model.load_state_dict(state)
-    return model.to(device).eval()
+    model = model.to(device).eval()
+    if fast:
+        from emiff_core.model.accelerate import FastOptions, accelerate
+        opts = FastOptions(bf16=bf16)
+        if model.infra is not None:
+            model.infra = accelerate(model.infra, opts)
+        model.vehicle = accelerate(model.vehicle, opts)
+    elif bf16:
+        raise ValueError("bf16 needs the fast path: drop --no-fast")
+    return model
 
 
 @torch.no_grad()
@@ -43,12 +55,13 @@ def predict_batch(model: EmiffDetector, batch: Batch, no_infra: bool = False) ->
 
 
 def predict_split(checkpoint, root, split: str = "val", split_file=None, out_dir="results", device="auto",
-                  wire: str | None = None, no_infra: bool = False, limit: int | None = None) -> Path:
+                  wire: str | None = None, no_infra: bool = False, limit: int | None = None, fast: bool = True,
+                  bf16: bool = False) -> Path:
     """Run `checkpoint` on every pair of `split` and write OUT_DIR/{vehicle_id}.json (results.py). -> out_dir."""
     from emiff_core.data import load_pairs
     from emiff_core.results import write_results
     dev = pick_device(device) if isinstance(device, str) else torch.device(device)
-    model = load_model(checkpoint, dev, wire)
+    model = load_model(checkpoint, dev, wire, fast, bf16)
     pairs = load_pairs(root, split=split, split_file=split_file, limit=limit)
     ds = PairDataset(pairs, model.cfg, train=False)
     collate = make_collate(model.cfg.pad_divisor)

@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import time
 
+import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage
 
+from emiff_core.device import torch_threads
 from emiff_infra_node import core
 from msg_codec.camera import camera_info_arrays, camera_info_r, join_camera, pose_to_T, stamp_to_ns
 from msg_codec.diagnostics import Level, diagnostic_array
@@ -34,7 +36,9 @@ PARAMS = (
     Param("device", "cpu", "torch device: cpu, cuda, cuda:1"),
     Param("wire", "fp32", "feature encoding on the link", runtime=True, choices=WireSetting.NAMES),
     Param("zstd", False, "lossless zstd on the tensor payload", runtime=True),
-    Param("threads", 0, "torch intra-op threads, 0 = torch's default", at_least(0)),
+    Param("fast", True, "the exact fast path (BN folding, channels_last, jit; equal to eager within 1e-4)"),
+    Param("bf16", False, "conv-heavy modules in bf16: faster, NOT exact (docs/realtime.md); needs fast"),
+    Param("threads", 0, "torch intra-op threads, 0 = every core this process may use", at_least(0)),
     Param("sensor_qos", "best_effort", "camera and pose subscriptions: best_effort matches every publisher",
           choices=tuple(SENSOR_QOS)),
     Param("frame_id", "infrastructure_camera", "frame of the feature message (the roadside camera)"),
@@ -48,13 +52,14 @@ class InfraNode(Node):
             p = declare(self, PARAMS)
         except ParamError as e:
             raise core.SetupError(str(e)) from None
-        if p["threads"] > 0:
-            import torch
-            torch.set_num_threads(p["threads"])
+        self.threads = torch_threads(p["threads"])
+        torch.set_num_threads(self.threads)
         self.wire_params = {"wire": p["wire"], "zstd": p["zstd"]}
         self.wire = core.parse_wire(p["wire"], p["zstd"])
         self.frame_id = p["frame_id"]
-        self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"])
+        # loaded, warmed up and run on this thread, the executor's only one (emiff_core/model_thread.py: why)
+        self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"], fast=p["fast"],
+                                               warm=True, bf16=p["bf16"])
         self.info = None          # (K, (w, h), S) of the latest camera_info (S: its r, the non-rigid residual)
         self.T_world_cam = None   # the latest camera pose
         self.seq = 0
@@ -71,7 +76,8 @@ class InfraNode(Node):
             self.create_subscription(cls, TOPICS[key], lambda msg, cb=cb: self._timed(cb, msg), sensor)
         watch(self, PARAMS, self.apply_param)
         self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} wire {self.wire.format} "
-                               f"on {p['device']}, sensor_qos {p['sensor_qos']}; "
+                               f"on {p['device']} (fast {p['fast']}, bf16 {p['bf16']}, {self.threads} threads), "
+                               f"sensor_qos {p['sensor_qos']}; "
                                f"{self.resolve_topic_name(TOPICS['image'])} -> {self.resolve_topic_name(TOPICS['feature'])}")
 
     def apply_param(self, name: str, value) -> None:

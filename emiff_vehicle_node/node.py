@@ -2,9 +2,11 @@
 
 A thin rclpy shell around assemble.py (image + latest camera_info + vehicle pose looked up at the image
 stamp + static camera mounting), pairing.py (which feature goes with which frame) and core.py (the model).
-Two callback groups on a 2-thread executor: `io` (subscriptions, the pairing timer: short) and `compute`
-(the model), so features keep arriving and wait_ms deadlines are kept while a frame runs; frames leave the
-pairing in order and the compute callback runs them in that order: one detections message per frame.
+The executor (one thread) serves the subscriptions and the pairing timer, so features keep arriving and
+wait_ms deadlines are kept while a frame runs; all torch work (loading, warm-up, every frame) runs on one
+ModelThread (emiff_core/model_thread.py: a model run from another thread than the one that loaded it was
+1.6x slower, docs/realtime.md). Frames leave the pairing in order and the model thread runs them in that
+order: one detections message per frame.
 A bad feature costs one error line and is dropped; its frame then runs vehicle-only.
 
 Topic names are relative (docs/nodes.md): `-r __ns:=/car3` moves them all, `-r name:=other` remaps one.
@@ -13,16 +15,16 @@ Parameters: the PARAMS table (msg_codec/params.py checks them; runtime changes w
 from __future__ import annotations
 
 import time
-from collections import deque
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage
 from visualization_msgs.msg import MarkerArray
 
+from emiff_core.device import torch_threads
 from emiff_core.model.detections import Detections
+from emiff_core.model_thread import ModelThread
 from emiff_vehicle_node import core
 from emiff_vehicle_node.assemble import FrameAssembler
 from emiff_vehicle_node.pairing import Pairing
@@ -35,8 +37,7 @@ from msg_codec.params import Param, ParamError, above, at_least, declare, watch
 from msg_codec.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_QOS
 
 NAME = "emiff_vehicle_node"
-# Pairing deadline check. Always on: cancelling a timer from a callback races with the multi-threaded
-# executor's wait ("timer is canceled" RCLError); an idle tick costs microseconds.
+# Pairing deadline check (and the model thread's health). Always on; an idle tick costs microseconds.
 TIMER_S = 0.01
 TOPICS = {"image": "vehicle/camera/image/compressed", "info": "vehicle/camera/camera_info",
           "cam_pose": "vehicle/camera/pose", "pose": "vehicle/pose", "feature": "infrastructure/emiff/feature",
@@ -45,7 +46,9 @@ PARAMS = (
     Param("checkpoint", "", "checkpoint file; '' = the shipped lite checkpoint"),
     Param("preset", "", "'' = the checkpoint's; otherwise must equal it"),
     Param("device", "cpu", "torch device: cpu, cuda, cuda:1"),
-    Param("threads", 0, "torch intra-op threads, 0 = torch's default", at_least(0)),
+    Param("fast", True, "the exact fast path (BN folding, channels_last, jit; equal to eager within 1e-4)"),
+    Param("bf16", False, "conv-heavy modules in bf16: faster, NOT exact (docs/realtime.md); needs fast"),
+    Param("threads", 0, "torch threads of the model thread, 0 = every core this process may use", at_least(0)),
     Param("max_age_ms", 200.0, "a feature serves a frame when |stamp difference| <= this", at_least(0.0), True),
     Param("wait_ms", 300.0, "how long a frame waits for a feature no earlier frame used", at_least(0.0), True),
     Param("max_pose_gap_ms", 250.0, "vehicle poses around an image stamp may be this far apart", above(0.0), True),
@@ -64,31 +67,29 @@ class VehicleNode(Node):
             p = declare(self, PARAMS)
         except ParamError as e:
             raise core.SetupError(str(e)) from None
-        if p["threads"] > 0:
-            import torch
-            torch.set_num_threads(p["threads"])
         self.frame_id = p["frame_id"]
-        self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"])
+        self.threads = torch_threads(p["threads"])
+        load = lambda: core.load_model(p["checkpoint"], p["preset"], p["device"], fast=p["fast"],  # noqa: E731
+                                       warm=True, bf16=p["bf16"])
+        self.worker = ModelThread(load, name="vehicle-model", threads=self.threads)
+        self.cfg = self.worker.model[0]
         self.frames = FrameAssembler(p["pose_buffer"], p["max_pose_gap_ms"], p["pose_wait_ms"])
         self.camera_r = None   # CameraInfo r of the vehicle camera; set with K, so every frame has it
         self.pairing = Pairing(p["max_age_ms"], p["wait_ms"])
-        self.jobs: deque = deque()
         self.counts = {"frames_fused": 0, "frames_vehicle_only": 0, "bad_features": 0, "frames_skipped": 0}
         self.io_s = self.compute_s = self.model_s = 0.0   # seconds in io / compute callbacks, in the model call
-        io, compute = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
         self.det_pub = self.create_publisher(MarkerArray, TOPICS["detections"], DETECTIONS)
         self.diag = self.create_publisher(DiagnosticArray, TOPICS["diagnostics"], DIAGNOSTICS)
-        self.kick = self.create_guard_condition(self.on_compute, compute)
-        self.create_timer(TIMER_S, self.release, io)
-        self.create_subscription(CompressedImage, TOPICS["feature"], self.on_feature, FEATURE, callback_group=io)
+        self.create_timer(TIMER_S, self.tick)
+        self.create_subscription(CompressedImage, TOPICS["feature"], self.on_feature, FEATURE)
         sensor = SENSOR_QOS[p["sensor_qos"]]
         for key, cls, cb in (("pose", PoseStamped, self.on_pose), ("cam_pose", PoseStamped, self.on_camera_pose),
                              ("info", CameraInfo, self.on_info), ("image", CompressedImage, self.on_image)):
-            self.create_subscription(cls, TOPICS[key], lambda msg, cb=cb: self._timed(cb, msg), sensor,
-                                     callback_group=io)
+            self.create_subscription(cls, TOPICS[key], lambda msg, cb=cb: self._timed(cb, msg), sensor)
         watch(self, PARAMS, self.apply_param)
         self.get_logger().info(
-            f"ready: preset {self.cfg.preset} variant {self.cfg.variant} on {p['device']}, max_age_ms "
+            f"ready: preset {self.cfg.preset} variant {self.cfg.variant} on {p['device']} (fast {p['fast']}, "
+            f"bf16 {p['bf16']}, {self.threads} threads), max_age_ms "
             f"{p['max_age_ms']} wait_ms {p['wait_ms']} max_pose_gap_ms {p['max_pose_gap_ms']}, sensor_qos "
             f"{p['sensor_qos']}; {self.resolve_topic_name(TOPICS['image'])} -> "
             f"{self.resolve_topic_name(TOPICS['detections'])}")
@@ -154,25 +155,29 @@ class VehicleNode(Node):
         self.release()
         self.io_s += time.perf_counter() - t0
 
+    def tick(self) -> None:
+        self.worker.check()      # a bug that stopped the model thread ends the process (traceback), no hang
+        self.release()
+
     def release(self) -> None:
-        """Move decided frames to the compute queue (io group: from the inputs and the timer)."""
+        """Hand decided frames to the model thread, in order (executor thread: inputs and the timer)."""
         self.assemble()
         if self.pairing.waiting():
-            self.jobs.extend(self.pairing.ready(time.monotonic_ns()))
-            if self.jobs:
-                self.kick.trigger()
+            for job in self.pairing.ready(time.monotonic_ns()):
+                self.worker.submit(self.run, job)
 
-    def on_compute(self) -> None:
-        while self.jobs:
-            self.run(self.jobs.popleft())
+    def destroy_node(self) -> None:
+        self.worker.close()      # finish the frame in flight before the publishers go
+        super().destroy_node()
 
-    def run(self, job) -> None:
+    def run(self, loaded, job) -> None:
+        """One frame on the model thread: run_vehicle, detections, diagnostics."""
         t0 = time.perf_counter()
         f, feature = job.frame, job.feature
         try:
             T_world_cam = join_camera(f.T_world_camera, self.camera_r)   # exact affine camera: pose + CameraInfo r
             inp = core.VehicleInput(f.jpeg, f.K, T_world_cam, f.T_world_vehicle_lidar, f.stamp_ns)
-            out = core.run_vehicle(self.cfg, self.model, inp, feature)
+            out = core.run_vehicle(self.cfg, loaded[1], inp, feature)
             dets, values = out.detections, dict(out.timings_ms)
         except (CodecError, ValueError, RuntimeError) as e:  # one bad frame: publish no boxes, stay up
             self.get_logger().error(f"vehicle frame at stamp {f.stamp_ns} failed: {type(e).__name__}: {e}")

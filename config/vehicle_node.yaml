@@ -22,3 +22,5 @@
     pose_buffer: 400          # vehicle poses kept (4 s at 100 Hz)
     sensor_qos: best_effort   # best_effort matches RELIABLE and BEST_EFFORT publishers; reliable: lossless replays
     frame_id: vehicle_lidar   # frame of the detections
+    trusted_keys: ""          # "" = accept unsigned features; else comma-separated .pub files: signed features only
+    replay_window_ms: 2000.0  # with trusted_keys: refuse a feature this much older than the newest of its key, or seen

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from emiff_core.checkpoint import CheckpointError
+from replay.out_path import OutputPathError
 from emiff_core.data import DatasetError, load_pairs
 from emiff_core.evaluate import BUCKETS, PROTOCOLS, THRESHOLDS, EvalError, Evaluator
 from emiff_core.results import ResultsError, read_results
@@ -65,7 +67,11 @@ def _source_dir(args) -> Path:
     kind = "checkpoint" if args.checkpoint is not None else "mcap"
     if kind == "checkpoint" and args.async_k:
         raise _Exit("emiff eval --checkpoint: predict_split runs VIC-Sync pairs only; drop --async-k", 2)
-    out = args.out if args.out is not None else Path(tempfile.mkdtemp(prefix=f"emiff_eval_{kind}_"))
+    if args.out is None:
+        args.temp_out = out = Path(tempfile.mkdtemp(prefix=f"emiff_eval_{kind}_"))   # removed if eval fails
+    else:
+        from replay.out_path import check_output_dir
+        out = check_output_dir(args.out, datasets=[args.data] if args.data else [])
     print(f"writing result files to {out}")
     if kind == "checkpoint":
         from emiff_core.infer import predict_split
@@ -112,6 +118,15 @@ def _json_safe(obj):
     return None if isinstance(obj, float) and math.isnan(obj) else obj
 
 
+def _drop_temp(args) -> None:
+    """A failed eval leaves no temp folder of its own behind (a folder given with --out is the user's)."""
+    import shutil
+    tmp = getattr(args, "temp_out", None)
+    if tmp is not None:
+        shutil.rmtree(tmp, ignore_errors=True)
+        print(f"removed {tmp}")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
@@ -128,9 +143,15 @@ def main(argv: list[str] | None = None) -> int:
             pairs = recorded
         res, ev, missing, extra = score(pairs, results, args.protocol)
     except _Exit as e:
+        _drop_temp(args)
         print(str(e), file=sys.stderr)
         return e.code
+    except (CheckpointError, OutputPathError) as e:
+        _drop_temp(args)
+        print(f"emiff eval: {e}", file=sys.stderr)
+        return 2
     except (ResultsError, EvalError, DatasetError, OSError, ValueError) as e:
+        _drop_temp(args)
         print(f"emiff eval: {e}", file=sys.stderr)
         return 1
     if args.mcap is not None:

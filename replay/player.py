@@ -20,6 +20,7 @@ other host measure latency against them, while messages of one frame keep equal 
 """
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -102,20 +103,37 @@ class _Restamper:
         self.header_first = bool(fields) and fields[0] == ("header", "std_msgs/Header")
         self.markers = type_name == "visualization_msgs/msg/MarkerArray"
 
-    def __call__(self, data: bytes) -> tuple[bytes, int]:
-        """(restamped bytes, the stamp): the wall time is read as late as possible before publish."""
+    def __call__(self, data: bytes, stamp: int) -> tuple[bytes, int]:
+        """(bytes with header stamp(s) := stamp, stamp)."""
         if self.header_first:
-            stamp = time.time_ns()
             return restamp_cdr(data, stamp), stamp
         if self.markers:
             from rclpy.serialization import deserialize_message, serialize_message
             from msg_codec.camera import ns_to_stamp
             msg = deserialize_message(data, self.cls)
-            stamp = time.time_ns()
             for m in msg.markers:
                 m.header.stamp = ns_to_stamp(stamp)
             return serialize_message(msg), stamp
-        return data, time.time_ns()  # no stamp to rewrite
+        return data, stamp  # no stamp to rewrite
+
+
+class _FrameClock:
+    """--restamp: one wall-time stamp per recorded stamp, so that the messages of one frame (image, camera_info,
+    poses: equal stamps in the file) keep equal stamps and still pair exactly; read when the first of them goes
+    out. Remembers the last 256 recorded stamps."""
+
+    def __init__(self, keep: int = 256):
+        self._map: dict[tuple[int, int], int] = {}
+        self._keep = keep
+
+    def __call__(self, recorded_ns: tuple[int, int]) -> int:
+        """(pass, recorded stamp) -> the wall-time stamp of that frame in that pass."""
+        stamp = self._map.get(recorded_ns)
+        if stamp is None:
+            stamp = self._map[recorded_ns] = time.time_ns()
+            if len(self._map) > self._keep:
+                self._map.pop(next(iter(self._map)))
+        return stamp
 
 
 class _LockStep:
@@ -163,7 +181,9 @@ class Player:
         from replay.mcap_io import read_metadata
         from msg_codec.qos import CLOCK
         self.node, self.path, self.opts, self.stop = node, path, opts, stop
-        self.summary = read_summary(path)
+        self.summary = read_summary(path)   # a full checked pass: a corrupt file fails before anything is published
+        if self.summary.note:
+            print(f"emiff replay: {self.summary.note}", file=sys.stderr, flush=True)
         types = self.summary.topic_types()
         missing = [t for t in (opts.topics or []) if t not in types]
         if missing:
@@ -180,6 +200,10 @@ class Player:
         self.pubs = {t: node.create_publisher(msg_class(types[t]), opts.namespace + t, self.qos[t]) for t in self.topics}
         self.poses = self._resampled_poses()
         self.restampers = {t: _Restamper(types[t]) for t in self.topics} if opts.restamp else {}
+        self.frame_clock = _FrameClock()
+        span_s = (self.summary.end_ns - self.summary.start_ns) / 1e9
+        if opts.start_s > span_s:
+            raise McapIOError(f"--start {opts.start_s:g} s: past the end of {path} (it spans {span_s:.3f} s)")
         self.header_first = {t: _Restamper(types[t]).header_first for t in self.topics} if opts.shift_stamps else {}
         self.shift_ns = 0   # set in run(): start_at_ns - first log time, with --shift-stamps
         self.clock_pub = None
@@ -373,7 +397,7 @@ class Player:
         """Publish the raw bytes (restamped when asked); returns the stamp that went out."""
         data, stamp = msg.data, msg.log_time_ns
         if self.opts.restamp:  # publish wall time: receivers measure latency against it
-            data, stamp = self.restampers[msg.topic](data)
+            data, stamp = self.restampers[msg.topic](data, self.frame_clock((self.stats.passes, msg.log_time_ns)))
         elif self.shift_ns and self.header_first[msg.topic]:
             stamp = cdr_stamp_ns(data) + self.shift_ns
             data = restamp_cdr(data, stamp)

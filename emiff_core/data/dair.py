@@ -93,6 +93,7 @@ class _Reader:
 
     def __init__(self, root: Path):
         self.root = root
+        self.real_root = root.resolve()
         self.coop_info_path = root / COOP / "data_info.json"
         self._side_dir = {side: root / side for side in (VEHICLE, INFRA)}
         self._side_info = {side: d / "data_info.json" for side, d in self._side_dir.items()}
@@ -131,7 +132,12 @@ class _Reader:
         rel = text(field(entry, key, info, where), info, where + key)
         if not rel or rel.startswith(("/", "\\")) or ".." in rel.replace("\\", "/").split("/"):
             raise DatasetError(info, where + key, "a relative path inside the side folder", describe(rel))
-        return self._side_dir[side] / rel, f"{info.name} {where}{key}"
+        path = self._side_dir[side] / rel
+        real = path.resolve()
+        if not real.is_relative_to(self.real_root):    # a symlink that leaves the dataset: a local file would leak
+            raise DatasetError(info, where + key, f"a file inside the dataset root {self.real_root}",
+                               f"{rel} -> {real}")
+        return path, f"{info.name} {where}{key}"
 
     # ---- VIC-Async-k (spec §8) -------------------------------------------------------------------
     def async_infra_id(self, iid: str, k: int, origin_field: str) -> str | None:
@@ -209,10 +215,8 @@ class _Reader:
     def _camera(self, side: str, entry: dict, where: str, T_world_cam: np.ndarray) -> tuple[CameraCalib, Path]:
         K, D, size = self._intrinsics(side, entry, where)
         image, origin = self.side_file(side, entry, where, "image_path")
-        if size is None:
-            size = jpeg_size(image, origin)          # the SOF header, no decode
-        elif not image.is_file():
-            raise DatasetError(image, "(image)", f"an existing JPEG file (named by {origin})", "no such file")
+        header_size = jpeg_size(image, origin)     # always: the SOF header, no decode (a random file fails)
+        size = header_size if size is None else size
         # K and D are memoised per file and shared by pairs: hand each pair its own copy
         return CameraCalib(K=K.copy(), D=D.copy(), width=size[0], height=size[1], T_world_cam=T_world_cam), image
 

@@ -37,7 +37,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 from emiff_core.checkpoint import load_checkpoint, save_checkpoint
 from emiff_core.data.pipeline import PairDataset, make_collate
 from emiff_core.device import DEVICE_CHOICES, autocast, make_grad_scaler, pick_device, resolve_amp
-from emiff_core.model.config import PRESETS, VARIANTS, ModelConfig, resolve
+from emiff_core.model.config import PRESETS, VARIANTS, ModelConfig, parse_overrides, resolve
 from emiff_core.train_loop import Progress, forward_loss, make_model, make_optimizer, milestones
 
 DEFAULT_EPOCHS = 12
@@ -77,20 +77,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-every", type=int, default=10, help="progress line every N steps when stderr is no tty")
     p.add_argument("--debug-rank-state", action="store_true", help=argparse.SUPPRESS)  # tests: per-rank hash
     return p
-
-
-def parse_overrides(items: list[str]) -> dict:
-    """['infra_dropout=0', 'image_size=[240,135]'] -> {'infra_dropout': 0, 'image_size': [240, 135]} (JSON values)."""
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        try:
-            if not sep or not key:
-                raise ValueError
-            out[key.strip()] = json.loads(value)
-        except ValueError:
-            raise ValueError(f"--set {item!r}: expected KEY=JSON, e.g. infra_dropout=0 or 'image_size=[240,135]'") from None
-    return out
 
 
 # ---------------------------------------------------------------- distributed (nanoGPT style)

@@ -17,11 +17,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 
 import torch
 from torch import Tensor, nn
 
-from .config import PRESETS, VARIANTS, ModelConfig, resolve
+from .config import PRESETS, SWITCHES, VARIANTS, ModelConfig, parse_overrides, resolve
 from .dcn import DeformConv2d
 from .detector import EmiffDetector, PairBatch
 from .views import ViewBatch
@@ -135,19 +136,20 @@ def summarize(cfg: ModelConfig) -> dict:
         hooks += [leaf.register_forward_hook(on_leaf(name)) for leaf in top.modules()]
     if model.infra is not None:
         hooks.append(model.infra.register_forward_hook(keep("f_T", pre=False)))
-    hooks.append(model.vehicle.neck3d.register_forward_pre_hook(keep("V", pre=True)))
+    hooks.append(model.vehicle.neck3d.register_forward_pre_hook(keep("V", pre=True)))   # (BEV: the vehicle's)
     with torch.no_grad():
         model(example_batch(cfg, 1, "meta"))
     for h in hooks:
         h.remove()
-    in_3d = ("vehicle.neck3d", "vehicle.head")
+    in_3d = ("vehicle.neck3d", "vehicle.neck3d_i", "vehicle.head")
     dcn_w = sum(m.weight.numel() for m in model.modules() if isinstance(m, DeformConv2d))
     p_total = _params(model)
-    p_2d = p_total - sum(rows[n]["params"] for n in in_3d)
+    p_2d = p_total - sum(rows[n]["params"] for n in in_3d if n in rows)
     f_T = extra.get("f_T")
     ordered = [rows[n] for n in dict.fromkeys(order)] + [r for n, r in rows.items() if n not in order]
     return {
-        "preset": cfg.preset, "variant": cfg.variant, "image_wh": list(cfg.image_size),
+        "preset": cfg.preset, "variant": cfg.variant, "switches": {k: getattr(cfg, k) for k in SWITCHES},
+        "ccr": cfg.ccr, "scr": cfg.scr, "pad_divisor": cfg.pad_divisor, "image_wh": list(cfg.image_size),
         "padded_hw": list(input_geometry(cfg)[2]),
         "params_total": p_total, "params_2d": p_2d, "params_2d_paper": p_2d - dcn_w,
         "transmitted_shape": list(f_T.shape) if f_T is not None else None,
@@ -159,7 +161,8 @@ def summarize(cfg: ModelConfig) -> dict:
 
 
 def format_table(s: dict) -> str:
-    lines = [f"EMIFF preset {s['preset']}, variant {s['variant']}, image {s['image_wh'][0]}x{s['image_wh'][1]} "
+    on = [k for k, v in s["switches"].items() if v is True] + [f"infra_scales={s['switches']['infra_scales']}"]
+    lines = [f"EMIFF preset {s['preset']}, variant {s['variant']} ({', '.join(on)}), image {s['image_wh'][0]}x{s['image_wh'][1]} "
              f"(padded {s['padded_hw'][1]}x{s['padded_hw'][0]}), batch 1, meta device",
              "", "| module | output shape | params | GMACs |", "|---|---|---:|---:|"]
     lines += [f"| {r['module']} | {r['shape']} | {r['params']:,} | {r['macs'] / 1e9:.3f} |" for r in s["modules"]]
@@ -187,10 +190,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", default="paper", choices=list(PRESETS))
     p.add_argument("--variant", default="emiff", choices=list(VARIANTS))
     p.add_argument("--image", type=_image, default=None, help="resize target WxH (default: the preset's)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=JSON",
+                   help="override a ModelConfig field as `emiff train --set` does (e.g. --set scr=256)")
     p.add_argument("--json", action="store_true", help="also print one JSON object as the last line")
     args = p.parse_args(argv)
-    over = {"image_size": args.image} if args.image else {}
-    s = summarize(resolve(args.preset, args.variant, **over))
+    try:
+        over = parse_overrides(args.overrides)
+        if args.image:
+            over["image_size"] = args.image
+        s = summarize(resolve(args.preset, args.variant, **over))
+    except ValueError as e:
+        print(f"emiff model: {e}", file=sys.stderr)
+        return 2
     print(format_table(s))
     if args.json:
         print(json.dumps({k: v for k, v in s.items() if k != "modules"}))

@@ -3,8 +3,10 @@
 Vehicle path: backbone_v + neck_v (4 levels) -> MFC_v -> mean over scales = f_veh (§4).
 Infra path (from the received f_T): FC decoder (§3) -> MultiScaleBlock -> MFC_i -> MFS with q = GAP(f_veh)
 = f_inf (§4). Then CCM on both (§5), point-sampling of each side into the voxel grid, fusion (§6), 3D neck,
-anchor head (§7). EMIFF_B: P2 on both sides, no MCA/CCM/FC. veh_only: no infra path. inf_only: the infra
-path only, scales averaged (EMIFF_Inf has no vehicle query, §9).
+anchor head (§7). Which modules run is read from the config's switches (fc, mfc, mfs, ccm, infra_scales,
+bev_fusion; config.py maps the variants): EMIFF_B has P2 on both sides, no MCA/CCM/FC; veh_only no infra
+path; inf_only the infra path only, scales averaged (EMIFF_Inf has no vehicle query, §9); emiff_bev runs
+one 3D neck per side and averages the BEV maps (VICFuser_BEV_MSCA_C_CCM).
 
 Vehicle-only fallback (a deviation from the paper, which fuses with a plain mean, §6): when no infra
 feature is there (`f_T=None`) or a frame's `infra_valid` is False, its infra view is removed. With
@@ -45,10 +47,12 @@ class VehicleHalf(nn.Module):
             self.mfc_v = MFC(C) if cfg.use_mca else None
         if cfg.use_infra:
             self.decoder = FCDecoder(C, cfg.fc_channels, cfg.fc_layers) if cfg.use_fc else None
-            self.ms_block = MultiScaleBlock(C) if cfg.use_mca else None
-            self.mfc_i = MFC(C) if cfg.use_mca else None
+            self.ms_block = MultiScaleBlock(C) if cfg.use_ms_block else None
+            self.mfc_i = MFC(C) if cfg.use_ms_block else None
         self.ccm = CCM(C, cfg.ccm_mid_channels) if cfg.use_ccm else None   # one module, both cameras (§5)
         self.neck3d = ImVoxelNeck(C, cfg.neck_channels, cfg.n_voxels[2])
+        # EMIFF_BEV: the infra volume gets its own 3D neck (neck_3d_i); neck3d is the vehicle's (neck_3d_v)
+        self.neck3d_i = ImVoxelNeck(C, cfg.neck_channels, cfg.n_voxels[2]) if cfg.bev_fusion else None
         self.head = AnchorHead(cfg)
 
     def vehicle_feature(self, img_v: Tensor) -> Tensor:
@@ -64,7 +68,7 @@ class VehicleHalf(nn.Module):
         if self.mfc_i is None:
             return x
         hats = self.mfc_i(self.ms_block(x))                          # 4 x (B, C, H/4, W/4)
-        if f_veh is None:                                            # inf_only: plain mean over scales (§9)
+        if f_veh is None or not self.cfg.use_mfs:                    # inf_only / mfs off: mean over scales (§9)
             return torch.stack(hats, 0).mean(0)
         return mfs(f_veh, hats)
 
@@ -100,7 +104,9 @@ class VehicleHalf(nn.Module):
 
     def fuse(self, f_veh: Tensor | None, view_v: ViewBatch | None, f_inf: Tensor | None,
              view_i: ViewBatch | None, infra_valid: Tensor | None) -> Tensor:
-        """Point-sample each side and fuse (§6): (B, C, X, Y, Z)."""
+        """Point-sample each side and fuse (§6): (B, C, X, Y, Z); with bev_fusion the BEV map (B, C3, Y, X)."""
+        if self.neck3d_i is not None:
+            return self.fuse_bev(f_veh, view_v, f_inf, view_i, infra_valid)
         vols, masks = [], []
         if f_veh is not None:
             vol, mask = sample_view(f_veh, view_v, self.cfg)         # (B, C, X, Y, Z), (B, 1, X, Y, Z)
@@ -117,11 +123,25 @@ class VehicleHalf(nn.Module):
         n_views = 2 if (self.cfg.use_infra and self.cfg.use_vehicle) else 1
         return fuse_volumes(vols, masks, self.cfg.mask_aware_fusion, n_views=n_views)
 
+    def fuse_bev(self, f_veh: Tensor, view_v: ViewBatch, f_inf: Tensor | None, view_i: ViewBatch | None,
+                 infra_valid: Tensor | None) -> Tensor:
+        """EMIFF_BEV: each side's volume through its own 3D neck, the BEV maps averaged -> (B, C3, Y, X).
+        A missing infra view counts as a zero map (plain mean), or is left out with mask_aware_fusion."""
+        bev = self.neck3d(sample_view(f_veh, view_v, self.cfg)[0])             # (B, C3, Y, X)
+        if f_inf is None:
+            return bev if self.cfg.mask_aware_fusion else bev / 2
+        bev_i = self.neck3d_i(sample_view(f_inf, view_i, self.cfg)[0])         # (B, C3, Y, X)
+        keep = self._valid(infra_valid, bev.shape[0], bev.device).to(bev.dtype)[:, None, None, None]
+        den = (1 + keep) if self.cfg.mask_aware_fusion else 2.0
+        return (bev + keep * bev_i) / den
+
     def forward(self, img_v: Tensor | None, view_v: ViewBatch | None, f_T: Tensor | None = None,
                 view_i: ViewBatch | None = None, infra_valid: Tensor | None = None) -> HeadOutput:
         f_veh, f_inf = self.features(img_v, view_v, f_T, view_i)
-        vol = self.fuse(f_veh, view_v, f_inf, view_i, infra_valid)  # (B, C, X, Y, Z)
-        return self.head(self.neck3d(vol))                           # BEV (B, C3, Y, X) -> head
+        fused = self.fuse(f_veh, view_v, f_inf, view_i, infra_valid)  # (B, C, X, Y, Z) or BEV
+        if self.neck3d_i is None:
+            fused = self.neck3d(fused)                                 # BEV (B, C3, Y, X)
+        return self.head(fused)
 
     @torch.no_grad()
     def predict(self, img_v: Tensor | None, view_v: ViewBatch | None, f_T: Tensor | None = None,

@@ -1,13 +1,18 @@
 """`emiff eval`: score result JSONs (or a checkpoint, or a recording) with the DAIR-V2X protocol.
 
     emiff eval --results DIR --data DAIR_ROOT --split val [--split-file F] [--protocol dair|emiff] [--json]
-    emiff eval --checkpoint CK [--out RESULTS] [--device cpu] --data DAIR_ROOT --split val ...
+    emiff eval --checkpoint CK [--out RESULTS] [--device cpu] [--async-k K] [--pose-noise-m S] --data DAIR_ROOT ...
+    emiff eval --late-fusion VEH_CK INF_CK [--out RESULTS] --data DAIR_ROOT --split val ...
     emiff eval --mcap REC.mcap [--out RESULTS] --data DAIR_ROOT --split val ...
 
 GT comes from the DAIR-V2X-C reader (emiff_core.data.load_pairs: cooperative data_info order, car superclass,
 world_8_points), mapped to vehicle_lidar with the true inverse of T_world_vehicle_lidar (the toolkit uses
 np.matrix(R).I). A split frame without a result file is scored as an empty prediction (no box) and counted;
 result files of frames outside the split are ignored and counted. Protocol: emiff_core/evaluate.py.
+--checkpoint runs the model on the split's pairs in memory (emiff_core/validate.py) with a progress bar,
+writes OUT/{vehicle_id}.json and OUT/pairing.json (which infrastructure frame each vehicle frame used: with
+--async-k K, frame i-k), and scores them. --late-fusion runs a veh_only and an inf_only checkpoint and
+merges their boxes (emiff_core/late_fusion.py).
 With --json the LAST stdout line is the result object (NaN written as null).
 """
 from __future__ import annotations
@@ -19,11 +24,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
-
 from emiff_core.data import DatasetError, load_pairs
-from emiff_core.evaluate import BUCKETS, PROTOCOLS, THRESHOLDS, EvalError, Evaluator
+from emiff_core.evaluate import BUCKETS, PROTOCOLS, THRESHOLDS, EvalError
 from emiff_core.results import ResultsError, read_results
+from emiff_core.scoring import score  # noqa: F401  (also imported from here by demo and tests)
 
 class _Exit(Exception):
     """A one-line failure with an exit code."""
@@ -40,6 +44,8 @@ def _parser() -> argparse.ArgumentParser:
     src.add_argument("--results", type=Path, help="folder of {vehicle_id}.json result files")
     src.add_argument("--checkpoint", type=Path, help="run this checkpoint on the split first, then score")
     src.add_argument("--mcap", type=Path, help="recording of /vehicle/emiff/detections to score")
+    src.add_argument("--late-fusion", type=Path, nargs=2, metavar=("VEH_CK", "INF_CK"),
+                     help="late fusion of a veh_only and an inf_only checkpoint (boxes cross the link)")
     p.add_argument("--out", type=Path, help="where --checkpoint/--mcap write result files (default: a new temp folder)")
     p.add_argument("--device", default="auto", help="torch device for --checkpoint (default auto)")
     p.add_argument("--no-infra", action="store_true",
@@ -48,44 +54,49 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, required=True, help="DAIR-V2X-C root (cooperative-vehicle-infrastructure/)")
     p.add_argument("--split", default="val", help="cooperative split: train/val/test/test_A or all (default val)")
     p.add_argument("--split-file", type=Path, help="split JSON (default: DATA/cooperative-split-data.json, else bundled)")
-    p.add_argument("--async-k", type=int, default=0, help="VIC-Async-k frame set (spec §8), default 0")
+    p.add_argument("--async-k", type=int, default=0,
+                   help="VIC-Async-k: vehicle frame i with infrastructure frame i-k (default 0, VIC-Sync)")
+    p.add_argument("--pose-noise-m", type=float, default=0.0,
+                   help="--checkpoint/--late-fusion: Gaussian x/y translation error (sigma, metres) on the infra pose")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pose noise (per frame)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--protocol", choices=PROTOCOLS, default="dair", help="dair (OpenDAIRV2X) or emiff (§5.9)")
     p.add_argument("--json", action="store_true", help="print the result object as the last line")
     return p
 
 
-def _source_dir(args) -> Path:
+def _run_models(args, pairs, out: Path) -> Path:
+    """--checkpoint / --late-fusion: run on `pairs` (the split, VIC-Async-k if asked), write OUT; -> OUT."""
+    from emiff_core.device import pick_device
+    from emiff_core.infer import load_model
+    from emiff_core.validate import pairing_manifest, predict_pairs
+    device = pick_device(args.device)
+    kw = dict(pose_noise_m=args.pose_noise_m, seed=args.seed, progress=not args.no_progress)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "pairing.json").write_text(json.dumps(pairing_manifest(pairs), indent=1))
+    if args.checkpoint is not None:
+        model = load_model(args.checkpoint, device, args.wire)
+        predict_pairs(model, pairs, device, no_infra=args.no_infra, out_dir=out, **kw)
+        return out
+    from emiff_core.late_fusion import predict_late_fusion
+    veh, inf = (load_model(ck, device, None) for ck in args.late_fusion)
+    predict_late_fusion(veh, inf, pairs, device, out_dir=out, **kw)
+    return out
+
+
+def _source_dir(args, pairs) -> Path:
     """The folder of result files: given, or produced by an extension source."""
     if args.results is not None:
         return args.results
-    kind = "checkpoint" if args.checkpoint is not None else "mcap"
-    if kind == "checkpoint" and args.async_k:
-        raise _Exit("emiff eval --checkpoint: predict_split runs VIC-Sync pairs only; drop --async-k", 2)
+    kind = "mcap" if args.mcap is not None else "checkpoint"
+    if kind == "mcap" and args.pose_noise_m:
+        raise _Exit("emiff eval --mcap: the recording's detections are fixed; --pose-noise-m needs --checkpoint", 2)
     out = args.out if args.out is not None else Path(tempfile.mkdtemp(prefix=f"emiff_eval_{kind}_"))
     print(f"writing result files to {out}")
     if kind == "checkpoint":
-        from emiff_core.infer import predict_split
-        return Path(predict_split(args.checkpoint, args.data, args.split, args.split_file, out, args.device,
-                                  wire=args.wire, no_infra=args.no_infra))
+        return _run_models(args, pairs, out)
     from replay.record_results import mcap_to_results
     return Path(mcap_to_results(args.mcap, out))
-
-
-def score(pairs, results: dict, protocol: str) -> tuple[dict, Evaluator, int, int]:
-    """PairSamples (dataset order) + read_results() output -> (result dict, evaluator, missing, extra)."""
-    ev = Evaluator(protocol)
-    missing = 0
-    empty = (np.zeros((0, 8, 3)), np.zeros(0, np.int64), np.zeros(0), 0.0)
-    for pair in pairs:
-        T_vehicle_world = np.linalg.inv(np.asarray(pair.T_world_vehicle_lidar, dtype=np.float64))
-        world = np.asarray(pair.gt_corners_world, dtype=np.float64).reshape(-1, 8, 3)
-        gt = world @ T_vehicle_world[:3, :3].T + T_vehicle_world[:3, 3]       # (G, 8, 3) vehicle_lidar
-        if pair.vehicle_id not in results:
-            missing += 1
-        corners, labels, scores, ab = results.get(pair.vehicle_id, empty)
-        ev.add_frame(gt, corners, labels, scores, ab, frame_id=pair.vehicle_id)
-    extra = len(set(results) - {p.vehicle_id for p in pairs})
-    return ev.result(), ev, missing, extra
 
 
 def format_table(res: dict, num_gt: dict[str, int], protocol: str) -> str:
@@ -110,10 +121,12 @@ def _json_safe(obj):
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        results = read_results(_source_dir(args))
+        if args.pose_noise_m < 0 or not math.isfinite(args.pose_noise_m):
+            raise _Exit(f"emiff eval: --pose-noise-m {args.pose_noise_m}: expected a finite sigma >= 0 (metres)", 2)
         pairs = load_pairs(args.data, args.split, split_file=args.split_file, async_k=args.async_k)
         if not pairs:
             raise _Exit(f"emiff eval: split {args.split!r} of {args.data} has no frames")
+        results = read_results(_source_dir(args, pairs))
         res, ev, missing, extra = score(pairs, results, args.protocol)
     except _Exit as e:
         print(str(e), file=sys.stderr)

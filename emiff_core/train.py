@@ -58,7 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS)
     p.add_argument("--repeat", type=int, default=3, help="passes over the split per epoch (RepeatDataset)")
-    p.add_argument("--batch-size", type=int, default=1, help="per process")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="per process (default: 2 for the paper presets, as the official vimi_960x540_12e_bs2 run; else 1)")
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--backbone-lr-mult", type=float, default=0.1)
@@ -69,8 +70,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--device", choices=DEVICE_CHOICES, default="auto")
     p.add_argument("--threads", type=int, default=None, help="CPU threads for torch (default: torch's choice)")
-    p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=None,
-                   help="CUDA mixed precision (bf16, else fp16 + GradScaler); default on for CUDA, off for CPU")
+    p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=False,
+                   help="CUDA mixed precision (bf16, else fp16 + GradScaler); off by default: fp32 as the official run")
+    p.add_argument("--backbone-weights", default=None, metavar="FILE",
+                   help="torchvision-format ResNet state dict (e.g. ImageNet resnet50 .pth) loaded into every backbone "
+                        "(weights_only; the paper fine-tunes ImageNet weights)")
+    p.add_argument("--val-every", type=int, default=None,
+                   help="validate every N epochs and keep OUT/best.pt by val car AP_3D@0.5 (the official save_best); "
+                        "0 = never (default: 1 for the paper presets, else 0)")
+    p.add_argument("--val-split", default="val", help="split scored by --val-every (default val)")
+    p.add_argument("--val-limit", type=int, default=None, help="score only the first N pairs of the val split")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=None, help="stop after this global step (saves OUT/last.pt)")
     p.add_argument("--wire", default=None, help="simulate the link in training: fp32, fp16, int8 ... (model2d)")
@@ -220,8 +229,39 @@ def train_step(r: Run, batch) -> dict[str, float]:
     return logged
 
 
+def apply_recipe_defaults(args) -> None:
+    """Flags left unset take the preset's recipe: the paper presets train as the official run (batch 2,
+    validation every epoch); the small presets keep batch 1 and no validation unless asked."""
+    paper = args.preset.startswith("paper")
+    if args.batch_size is None:
+        args.batch_size = 2 if paper else 1
+    if args.val_every is None:
+        args.val_every = 1 if paper else 0
+    if args.batch_size < 1 or args.val_every < 0:
+        raise ValueError(f"--batch-size {args.batch_size} must be >= 1 and --val-every {args.val_every} >= 0")
+
+
+def load_backbones(model: nn.Module, path: str) -> int:
+    """Load a torchvision ResNet file into every backbone of the model -> how many; one-line errors."""
+    import pickle
+
+    from emiff_core.model.backbone import ResNet, load_backbone_weights
+    if not Path(path).is_file():
+        raise ValueError(f"--backbone-weights {path}: no such file")
+    nets = [m for m in model.modules() if isinstance(m, ResNet)]
+    for net in nets:
+        try:
+            load_backbone_weights(net, path)
+        except (RuntimeError, pickle.UnpicklingError, EOFError) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ValueError(f"--backbone-weights {path}: not a torch state dict file loadable with "
+                             f"weights_only=True ({first[:160]})") from None
+    return len(nets)
+
+
 def setup_run(args) -> tuple[Run, int]:
     """Build the process's Run; -> (run, number of pairs)."""
+    apply_recipe_defaults(args)
     rank, world, device = setup_distributed(args.device)
     amp = resolve_amp(args.amp, device)
     cfg = resolve(args.preset, args.variant, **parse_overrides(args.overrides))
@@ -231,7 +271,10 @@ def setup_run(args) -> tuple[Run, int]:
     steps_per_epoch = math.ceil(math.ceil(len(ds) / world) / args.batch_size)
     total = steps_per_epoch * args.epochs
     torch.manual_seed(args.seed)  # identical init on every rank
-    model = make_model(cfg, args.wire).to(device)
+    model = make_model(cfg, args.wire)
+    if args.backbone_weights and not args.resume:
+        load_backbones(model, args.backbone_weights)
+    model = model.to(device)
     ddp = model
     if world > 1:  # find_unused_parameters as the official config (§1)
         ddp = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
@@ -262,6 +305,8 @@ def run(args) -> int:
         if log is not None:
             log.close()
             progress.close()
+            from emiff_core.curves import write_curves
+            write_curves(r.out)
     if args.debug_rank_state:
         sync_buffers(r.model, r.world)
         (r.out / f"rank{r.rank}_state.json").write_text(json.dumps({"step": step, "sha256": state_hash(r.model)}))
@@ -314,11 +359,39 @@ def _epoch_loop(r: Run, step: int, epoch: int, skip: int, progress, log, flag: S
             if step >= r.total_steps or flag.stop:
                 break
         skip = 0
-        if b >= r.steps_per_epoch:  # a whole epoch: next LR (step policy by epoch, §1), epoch_K.pt
+        ended = b >= r.steps_per_epoch
+        if ended:  # a whole epoch: next LR (step policy by epoch, §1), epoch_K.pt
             epoch, b = epoch + 1, 0
             r.sched.step()
         _save(r, step, epoch, b)
+        if ended and r.args.val_every and epoch % r.args.val_every == 0:
+            validate_epoch(r, epoch, step)
     return step
+
+
+def validate_epoch(r: Run, epoch: int, step: int) -> None:
+    """Score the model on the val split (rank 0), append OUT/val.jsonl, keep OUT/best.pt by car AP_3D@0.5
+    overall (the official save_best='car_3d_0.5'), redraw OUT/curves.png."""
+    if r.rank == 0:
+        from emiff_core.curves import write_curves
+        from emiff_core.data import load_pairs
+        from emiff_core.validate import evaluate_model
+        pairs = load_pairs(r.args.data, split=r.args.val_split, split_file=r.args.split_file, limit=r.args.val_limit)
+        res = evaluate_model(r.model, pairs, r.device)
+        rec = {"epoch": epoch, "step": step, "frames": res["frames"], "car_3d_0.5": res["3d"]["0.5"]["overall"],
+               "car_bev_0.5": res["bev"]["0.5"]["overall"], "ap": {v: res[v] for v in ("3d", "bev")}}
+        vals = r.out / "val.jsonl"
+        prev = [json.loads(line)["car_3d_0.5"] for line in vals.read_text().splitlines()] if vals.exists() else []
+        with open(vals, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        best = [v for v in prev if v is not None and not math.isnan(v)]
+        if not math.isnan(rec["car_3d_0.5"]) and (not best or rec["car_3d_0.5"] > max(best)):
+            save_checkpoint(r.out / "best.pt", r.model, r.cfg, {"epoch": epoch, "step": step, "val": rec})
+        print(f"val epoch {epoch}: car AP_3D@0.5 {rec['car_3d_0.5']:.2f} AP_BEV@0.5 {rec['car_bev_0.5']:.2f} "
+              f"({res['frames']} frames)", file=sys.stderr)
+        write_curves(r.out)
+    if r.world > 1:
+        dist.barrier()
 
 
 def _any_rank(stop: bool, r: Run) -> bool:

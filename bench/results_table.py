@@ -8,6 +8,9 @@ Each variant trains into OUT/<variant>; a run that was stopped (Ctrl-C saves OUT
 finished is resumed, so the table can be made in pieces: run the same command again. The `emiff` row is
 followed by its vehicle-only fallback (the same weights, no infrastructure feature: `emiff eval --no-infra`).
 `--shipped CK` adds a row for an already trained checkpoint (e.g. the bundled lite_synthetic.pt).
+The variants are the paper's ablation rows (emiff_b, emiff_ccm, emiff_mca, emiff_mca_ccm, emiff), EMIFF_BEV
+(emiff_bev) and the single-side detectors; when veh_only and inf_only are both in the run, an `lf` row
+follows: their late fusion (`emiff eval --late-fusion`, the boxes cross the link; AB = their bytes).
 The markdown table is printed and written to OUT/table.md, the raw result objects to OUT/table.json.
 """
 from __future__ import annotations
@@ -18,7 +21,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-VARIANTS = ("emiff", "emiff_b", "veh_only", "inf_only")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from emiff_core.model.config import VARIANTS  # noqa: E402  (emiff_b ... emiff, emiff_bev, veh_only, inf_only)
 BUCKETS = ("overall", "0-30", "30-50", "50-100")
 
 
@@ -43,9 +47,10 @@ def train(variant: str, a) -> Path:
     return out / "last.pt"
 
 
-def score(checkpoint: Path, a, name: str, *extra: str) -> dict:
-    cmd = emiff("eval", "--checkpoint", str(checkpoint), "--data", str(a.data), "--split", "val", "--device", "cpu",
-                "--out", str(a.out / "results" / name), "--json", *extra)
+def score(checkpoint: Path | None, a, name: str, *extra: str) -> dict:
+    src = ["--checkpoint", str(checkpoint)] if checkpoint is not None else []
+    cmd = emiff("eval", *src, "--data", str(a.data), "--split", "val", "--device", "cpu",
+                "--out", str(a.out / "results" / name), "--json", "--no-progress", *extra)
     print("+", " ".join(cmd[2:]), flush=True)
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
@@ -78,11 +83,15 @@ def main(argv: list[str] | None = None) -> int:
     if a.shipped:
         rows.append((f"shipped {a.shipped.name}", score(a.shipped, a, "shipped")))
         rows.append((f"shipped {a.shipped.name}, vehicle-only fallback", score(a.shipped, a, "shipped_no_infra", "--no-infra")))
+    cks = {}
     for variant in a.variants:
-        ck = train(variant, a)
+        ck = cks[variant] = train(variant, a)
         rows.append((variant, score(ck, a, variant)))
         if variant == "emiff":
             rows.append(("emiff, vehicle-only fallback", score(ck, a, "emiff_no_infra", "--no-infra")))
+    if "veh_only" in cks and "inf_only" in cks:
+        rows.append(("lf (veh_only + inf_only boxes)",
+                     score(None, a, "lf", "--late-fusion", str(cks["veh_only"]), str(cks["inf_only"]))))
     text = table(rows)
     print(text)
     a.out.mkdir(parents=True, exist_ok=True)

@@ -82,12 +82,12 @@ class ModelConfig:
     mask_aware_fusion: bool = False
     infra_dropout: float = 0.0
     # -- module switches (the ablation). Defaults: the full model; a variant sets all of them.
-    fc: bool = True                      # feature compressor FC on the infrastructure side (§3)
-    mfc: bool = True                     # MFC: DCN + UpConv per scale, both sides (§4); off = P2 only
-    mfs: bool = True                     # MFS: scale attention with the vehicle query (§4); off = mean over scales
-    ccm: bool = True                     # camera-aware channel masking (§5)
+    fc: bool = True                      # feature compressor FC on the infrastructure side
+    mfc: bool = True                     # MFC: DCN + UpConv per scale, both sides ; off = P2 only
+    mfs: bool = True                     # MFS: scale attention with the vehicle query; off = mean over scales
+    ccm: bool = True                     # camera-aware channel masking (CCM)
     # where the infra's 4 scales come from when mfc is on: "rebuild" = the vehicle rebuilds them from the
-    # received stride-4 map (MultiScaleBlock, §3); "fpn" = the infra node runs MFC_i on its 4 FPN levels and
+    # received stride-4 map (MultiScaleBlock); "fpn" = the infra node runs MFC_i on its 4 FPN levels and
     # sends their mean (VICFuser_Voxel_MS_CCM; needs fc and mfs off)
     infra_scales: str = "rebuild"
     bev_fusion: bool = False             # EMIFF_BEV: one 3D neck per side, BEV maps averaged (not the voxels)
@@ -128,7 +128,7 @@ class ModelConfig:
 
     @property
     def use_ccm(self) -> bool:
-        """Camera-aware channel masking (EMIFF_Veh/Inf have none in the code, §9)."""
+        """Camera-aware channel masking (EMIFF_Veh/Inf have none in the official code)."""
         return self.ccm
 
     @property

@@ -3,9 +3,10 @@
 Vehicle path: backbone_v + neck_v (4 levels) -> MFC_v -> mean over scales = f_veh (§4).
 Infra path (from the received f_T): FC decoder (§3) -> MultiScaleBlock -> MFC_i -> MFS with q = GAP(f_veh)
 = f_inf (§4). Then CCM on both (§5), point-sampling of each side into the voxel grid, fusion (§6), 3D neck,
-anchor head (§7). Which modules run is read from the config's switches (fc, mfc, mfs, ccm, infra_scales,
+anchor head (§7).
+Which modules run is read from the config's switches (fc, mfc, mfs, ccm, infra_scales,
 bev_fusion; config.py maps the variants): EMIFF_B has P2 on both sides, no MCA/CCM/FC; veh_only no infra
-path; inf_only the infra path only, scales averaged (EMIFF_Inf has no vehicle query, §9); emiff_bev runs
+path; inf_only the infra path only, scales averaged (EMIFF_Inf has no vehicle query); emiff_bev runs
 one 3D neck per side and averages the BEV maps (VICFuser_BEV_MSCA_C_CCM).
 
 Vehicle-only fallback (a deviation from the paper, which fuses with a plain mean, §6): when no infra
@@ -68,7 +69,7 @@ class VehicleHalf(nn.Module):
         if self.mfc_i is None:
             return x
         hats = self.mfc_i(self.ms_block(x))                          # 4 x (B, C, H/4, W/4)
-        if f_veh is None or not self.cfg.use_mfs:                    # inf_only / mfs off: mean over scales (§9)
+        if f_veh is None or not self.cfg.use_mfs:                    # inf_only / mfs off: mean over scales
             return torch.stack(hats, 0).mean(0)
         return mfs(f_veh, hats)
 
@@ -104,7 +105,7 @@ class VehicleHalf(nn.Module):
 
     def fuse(self, f_veh: Tensor | None, view_v: ViewBatch | None, f_inf: Tensor | None,
              view_i: ViewBatch | None, infra_valid: Tensor | None) -> Tensor:
-        """Point-sample each side and fuse (§6): (B, C, X, Y, Z); with bev_fusion the BEV map (B, C3, Y, X)."""
+        """Point-sample each side and fuse: (B, C, X, Y, Z); with bev_fusion the BEV map (B, C3, Y, X)."""
         if self.neck3d_i is not None:
             return self.fuse_bev(f_veh, view_v, f_inf, view_i, infra_valid)
         vols, masks = [], []

@@ -22,7 +22,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def measure(name: str, ck: str, data: str, split: str, limit, ks, sigmas, device) -> list[dict]:
+def measure(name: str, ck: str, data: str, split: str, limit, ks, sigmas, device, fallback: bool = False) -> list[dict]:
     from emiff_core.data import load_pairs
     from emiff_core.infer import load_model
     from emiff_core.validate import evaluate_model
@@ -35,6 +35,11 @@ def measure(name: str, ck: str, data: str, split: str, limit, ks, sigmas, device
                      "ap_3d_0.5": res["3d"]["0.5"]["overall"], "ap_bev_0.5": res["bev"]["0.5"]["overall"]})
         print(rows[-1], file=sys.stderr)
     pairs = load_pairs(data, split=split, limit=limit)
+    if fallback:    # the floor: the same weights without any infrastructure feature (emiff eval --no-infra)
+        res = evaluate_model(model, pairs, device, progress=False, no_infra=True)
+        rows.append({"model": name, "axis": "no_infra", "value": 0, "frames": res["frames"],
+                     "ap_3d_0.5": res["3d"]["0.5"]["overall"], "ap_bev_0.5": res["bev"]["0.5"]["overall"]})
+        print(rows[-1], file=sys.stderr)
     for s in sigmas:
         res = evaluate_model(model, pairs, device, progress=False, pose_noise_m=s)
         rows.append({"model": name, "axis": "pose_noise_m", "value": s, "frames": res["frames"],
@@ -70,6 +75,7 @@ def main(argv=None) -> int:
     p.add_argument("--async-k", type=int, nargs="*", default=[0, 1, 2, 3])
     p.add_argument("--pose-noise-m", type=float, nargs="*", default=[0.0, 0.5, 1.0, 2.0])
     p.add_argument("--limit", type=int, default=None)
+    p.add_argument("--fallback", action="store_true", help="also score the vehicle-only fallback (no infra feature)")
     p.add_argument("--out", default="runs/robustness")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--device", default="cpu")
@@ -82,7 +88,8 @@ def main(argv=None) -> int:
         name, sep, ck = item.partition("=")
         if not sep:
             p.error(f"--checkpoint {item!r}: expected NAME=PATH")
-        rows += measure(name, ck, a.data, a.split, a.limit, a.async_k, a.pose_noise_m, torch.device(a.device))
+        rows += measure(name, ck, a.data, a.split, a.limit, a.async_k, a.pose_noise_m, torch.device(a.device),
+                        a.fallback)
         (out / "robustness.json").write_text(json.dumps(rows, indent=1))
     (out / "robustness.md").write_text(table(rows) + "\n")
     draw(rows, out / "robustness.png")

@@ -8,7 +8,8 @@
 GT comes from the DAIR-V2X-C reader (emiff_core.data.load_pairs: cooperative data_info order, car superclass,
 world_8_points), mapped to vehicle_lidar with the true inverse of T_world_vehicle_lidar (the toolkit uses
 np.matrix(R).I). A split frame without a result file is scored as an empty prediction (no box) and counted;
-result files of frames outside the split are ignored and counted. Protocol: emiff_core/evaluate.py.
+result files of frames outside the split are ignored and counted. With --mcap only the recorded frames are
+scored (a recording of 10 frames is not 170 empty ones), and the split frames absent from it are counted. Protocol: emiff_core/evaluate.py.
 --checkpoint runs the model on the split's pairs in memory (emiff_core/validate.py) with a progress bar,
 writes OUT/{vehicle_id}.json and OUT/pairing.json (which infrastructure frame each vehicle frame used: with
 --async-k K, frame i-k), and scores them. --late-fusion runs a veh_only and an inf_only checkpoint and
@@ -51,6 +52,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-infra", action="store_true",
                    help="--checkpoint: score the vehicle-only fallback (no infrastructure feature, AB 0)")
     p.add_argument("--wire", default=None, help="--checkpoint: simulate the link (fp32, fp16, int8-per-tensor, ...)")
+    p.add_argument("--fast", action=argparse.BooleanOptionalAction, default=True,
+                   help="--checkpoint: the nodes' exact fast path (equal to eager within 1e-4; default on)")
+    p.add_argument("--bf16", action="store_true", help="--checkpoint: conv-heavy modules in bf16 (faster, NOT exact)")
     p.add_argument("--data", type=Path, required=True, help="DAIR-V2X-C root (cooperative-vehicle-infrastructure/)")
     p.add_argument("--split", default="val", help="cooperative split: train/val/test/test_A or all (default val)")
     p.add_argument("--split-file", type=Path, help="split JSON (default: DATA/cooperative-split-data.json, else bundled)")
@@ -75,11 +79,11 @@ def _run_models(args, pairs, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     (out / "pairing.json").write_text(json.dumps(pairing_manifest(pairs), indent=1))
     if args.checkpoint is not None:
-        model = load_model(args.checkpoint, device, args.wire)
+        model = load_model(args.checkpoint, device, args.wire, args.fast, args.bf16)
         predict_pairs(model, pairs, device, no_infra=args.no_infra, out_dir=out, **kw)
         return out
     from emiff_core.late_fusion import predict_late_fusion
-    veh, inf = (load_model(ck, device, None) for ck in args.late_fusion)
+    veh, inf = (load_model(ck, device, None, args.fast, args.bf16) for ck in args.late_fusion)
     predict_late_fusion(veh, inf, pairs, device, out_dir=out, **kw)
     return out
 
@@ -127,6 +131,13 @@ def main(argv: list[str] | None = None) -> int:
         if not pairs:
             raise _Exit(f"emiff eval: split {args.split!r} of {args.data} has no frames")
         results = read_results(_source_dir(args, pairs))
+        absent = 0
+        if args.mcap is not None:   # score exactly what was recorded
+            recorded = [p for p in pairs if p.vehicle_id in results]
+            absent = len(pairs) - len(recorded)
+            if not recorded:
+                raise _Exit(f"emiff eval: {args.mcap} holds none of the {len(pairs)} frames of split {args.split!r}", 2)
+            pairs = recorded
         res, ev, missing, extra = score(pairs, results, args.protocol)
     except _Exit as e:
         print(str(e), file=sys.stderr)
@@ -134,11 +145,15 @@ def main(argv: list[str] | None = None) -> int:
     except (ResultsError, EvalError, DatasetError, OSError, ValueError) as e:
         print(f"emiff eval: {e}", file=sys.stderr)
         return 1
-    print(f"{len(results)} result files; {missing} of {len(pairs)} split frames have none and are scored as "
-          f"empty predictions; {extra} files outside the split ignored")
+    if args.mcap is not None:
+        print(f"{len(pairs)} recorded frames of split {args.split!r} scored; {absent} split frames are not in the "
+              f"recording and are not scored; {extra} recorded frames outside the split ignored")
+    else:
+        print(f"{len(results)} result files; {missing} of {len(pairs)} split frames have none and are scored as "
+              f"empty predictions; {extra} files outside the split ignored")
     print(format_table(res, ev.num_gt(), args.protocol))
     if args.json:
-        print(json.dumps(_json_safe(res)))
+        print(json.dumps(_json_safe({**res, "absent": absent} if args.mcap is not None else res)))
     return 0
 
 

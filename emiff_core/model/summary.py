@@ -14,15 +14,14 @@ weights, which mmcv's counter skips (spec/emiff_model.md §11).
 """
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 
 import torch
 from torch import Tensor, nn
 
-from .config import PRESETS, SWITCHES, VARIANTS, ModelConfig, parse_overrides, resolve
+from msg_codec.quantize import WireSetting
+
+from .config import SWITCHES, ModelConfig
 from .dcn import DeformConv2d
 from .detector import EmiffDetector, PairBatch
 from .views import ViewBatch
@@ -153,7 +152,7 @@ def summarize(cfg: ModelConfig) -> dict:
         "padded_hw": list(input_geometry(cfg)[2]),
         "params_total": p_total, "params_2d": p_2d, "params_2d_paper": p_2d - dcn_w,
         "transmitted_shape": list(f_T.shape) if f_T is not None else None,
-        "transmitted_bytes": f_T.numel() * 4 if f_T is not None else 0,
+        "transmitted_bytes": WireSetting().tensor_bytes(tuple(f_T.shape)) if f_T is not None else 0,   # fp32
         "volume_shape": list(extra["V"].shape), "macs_total": sum(r["macs"] for r in rows.values()),
         "macs_2d": sum(r["macs"] for n, r in rows.items() if n not in in_3d),
         "macs": {r["module"]: r["macs"] for r in ordered}, "modules": ordered,
@@ -173,36 +172,3 @@ def format_table(s: dict) -> str:
               "(conv/linear/deform/BN; grid_sample, pooling, upsampling not counted)",
               f"transmitted f_T: {s['transmitted_shape']} = {s['transmitted_bytes']:,} B as fp32"]
     return "\n".join(lines)
-
-
-def _image(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--image {text!r}: expected WxH, e.g. 960x540") from None
-    if w <= 0 or h <= 0:
-        raise argparse.ArgumentTypeError(f"--image {text!r}: width and height must be positive")
-    return w, h
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="emiff model", description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default="paper", choices=list(PRESETS))
-    p.add_argument("--variant", default="emiff", choices=list(VARIANTS))
-    p.add_argument("--image", type=_image, default=None, help="resize target WxH (default: the preset's)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=JSON",
-                   help="override a ModelConfig field as `emiff train --set` does (e.g. --set scr=256)")
-    p.add_argument("--json", action="store_true", help="also print one JSON object as the last line")
-    args = p.parse_args(argv)
-    try:
-        over = parse_overrides(args.overrides)
-        if args.image:
-            over["image_size"] = args.image
-        s = summarize(resolve(args.preset, args.variant, **over))
-    except ValueError as e:
-        print(f"emiff model: {e}", file=sys.stderr)
-        return 2
-    print(format_table(s))
-    if args.json:
-        print(json.dumps({k: v for k, v in s.items() if k != "modules"}))
-    return 0

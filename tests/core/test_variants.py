@@ -9,7 +9,7 @@ import torch
 from emiff_core.model.config import VARIANT_SWITCHES, ModelConfig, resolve
 from emiff_core.model.detector import EmiffDetector
 from emiff_core.model.summary import example_batch, summarize
-from emiff_core.model.summary import main as summary_main
+from emiff_cli.model_cmd import main as summary_main
 from emiff_core.model.vehicle_half import VehicleHalf
 
 # official per-module counts (Bosszhe/EMIFF modules, counted by hand from their layers)

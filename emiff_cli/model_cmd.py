@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
-from emiff_core.model.config import PRESETS, VARIANTS, resolve
+from emiff_core.model.config import PRESETS, VARIANTS, parse_overrides, resolve
 from emiff_core.model.summary import format_table, summarize
 
 
@@ -24,10 +25,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", default="paper", choices=list(PRESETS))
     p.add_argument("--variant", default="emiff", choices=list(VARIANTS))
     p.add_argument("--image", type=_image, default=None, help="resize target WxH (default: the preset's)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=JSON",
+                   help="override a ModelConfig field as `emiff train --set` does (e.g. --set scr=256)")
     p.add_argument("--json", action="store_true", help="also print one JSON object as the last line")
     args = p.parse_args(argv)
-    over = {"image_size": args.image} if args.image else {}
-    s = summarize(resolve(args.preset, args.variant, **over))
+    try:
+        over = parse_overrides(args.overrides)
+        if args.image:
+            over["image_size"] = args.image
+        s = summarize(resolve(args.preset, args.variant, **over))
+    except ValueError as e:
+        print(f"emiff model: {e}", file=sys.stderr)
+        return 2
     print(format_table(s))
     if args.json:
         print(json.dumps({k: v for k, v in s.items() if k != "modules"}))

@@ -25,13 +25,12 @@ import sys
 import tempfile
 from pathlib import Path
 
-
 from emiff_core.checkpoint import CheckpointError
-from replay.out_path import OutputPathError
 from emiff_core.data import DatasetError, load_pairs
 from emiff_core.evaluate import BUCKETS, PROTOCOLS, THRESHOLDS, EvalError
 from emiff_core.results import ResultsError, read_results
 from emiff_core.scoring import score  # noqa: F401  (also imported from here by demo and tests)
+from replay.out_path import OutputPathError
 
 class _Exit(Exception):
     """A one-line failure with an exit code."""

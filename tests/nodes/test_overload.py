@@ -54,5 +54,5 @@ def test_every_frame_of_a_burst_is_answered_or_counted(ros_domain, tiny_set, tmp
     assert rc == 0
     dropped = int(diag["frames_dropped"])
     assert answered + dropped == N, (answered, dropped, diag)
-    assert dropped == int(diag["dropped"]) + int(diag["frames_dropped_overload"]) + int(diag["frames_lost_dds"])
+    assert dropped == int(diag["frames_skipped"]) + int(diag["frames_dropped_overload"]) + int(diag["frames_lost_dds"])
     assert max(depths) <= 8, depths

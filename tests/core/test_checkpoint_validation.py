@@ -57,8 +57,8 @@ def test_eval_refuses_bad_checkpoints_in_one_line(base, tmp_path):
         torch.save(bad, path)
         r = subprocess.run([EMIFF, "eval", "--checkpoint", str(path), "--data", str(root), "--split", "all"],
                            capture_output=True, text=True, env=env, timeout=300)
-        lines = r.stderr.strip().splitlines()
-        assert r.returncode == 2 and len(lines) == 1, (name, r.returncode, r.stderr[-2000:])
+        lines = [l for l in r.stderr.strip().splitlines() if l.startswith("emiff eval:")]   # (the reader may log)
+        assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, (name, r.returncode, r.stderr[-2000:])
         assert str(path) in lines[0] and expect in lines[0], (name, lines[0])
         assert list(tmp.iterdir()) == [], f"{name}: eval left {list(tmp.iterdir())}"
 

@@ -50,8 +50,12 @@ def _decoded(path: Path, topic: str) -> list:
 
 
 def _fused_frames(bus: Bus, stamps: list[int]) -> dict[int, dict[str, str]]:
-    diags = bus.wait_count(DIAGNOSTICS, len(stamps), timeout_s=120, name="emiff_vehicle_node")
-    return {r.stamp_ns: vehicle_diag(r) for r in diags if r.stamp_ns in stamps}
+    """The vehicle node's diagnostics of these stamps (waits for all of them)."""
+    def mine() -> dict[int, dict[str, str]]:
+        return {r.stamp_ns: vehicle_diag(r) for r in bus.got[DIAGNOSTICS]
+                if r.stamp_ns in stamps and r.msg.status[0].name == "emiff_vehicle_node"}
+    assert bus.wait_for(lambda: len(mine()) == len(stamps), 120), sorted(mine())
+    return mine()
 
 
 def test_best_effort_driver_drives_both_nodes_and_the_recording_replays_fused(ros_domain, tiny_set, tmp_path):

@@ -11,7 +11,9 @@
     checkpoint: ""            # "" = the shipped lite checkpoint
     preset: ""                # "" = the checkpoint's; otherwise must equal it
     device: cpu
-    threads: 0
+    fast: true                # the exact fast path (BN folding, channels_last, jit; = eager within 1e-4)
+    bf16: false               # conv-heavy modules in bf16: faster, NOT exact (docs/realtime.md); needs fast
+    threads: 0                # torch threads of the model thread, 0 = every core this process may use
     max_age_ms: 200.0         # a feature serves a vehicle frame when |stamp difference| <= this   (runtime)
     wait_ms: 300.0            # how long a frame waits for a not-yet-used feature before it goes on
                               # (re-using the newest one within max_age, else vehicle-only)     (runtime)
@@ -20,3 +22,5 @@
     pose_buffer: 400          # vehicle poses kept (4 s at 100 Hz)
     sensor_qos: best_effort   # best_effort matches RELIABLE and BEST_EFFORT publishers; reliable: lossless replays
     frame_id: vehicle_lidar   # frame of the detections
+    trusted_keys: ""          # "" = accept unsigned features; else comma-separated .pub files: signed features only
+    replay_window_ms: 2000.0  # with trusted_keys: refuse a feature this much older than the newest of its key, or seen

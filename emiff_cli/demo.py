@@ -22,10 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
+from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE
+
 DEMO_SEED = 2027                 # the shipped checkpoint trains on other seeds (emiff_core/checkpoints/MAKING.md)
 DEMO_PAIRS, DEMO_FRAMES_PER_SCENE = 60, 10    # 6 scenes: the val split gets one (replay/synthetic/layout.py)
 CACHE = Path(os.environ.get("EMIFF_CACHE", Path.home() / ".cache" / "emiff"))
-DETECTIONS, FEATURE, DIAGNOSTICS = "/vehicle/emiff/detections", "/infrastructure/emiff/feature", "/diagnostics"
 REPLAY_RATE = 1000.0             # lock-step paces the replay; gaps between scenes/batches are not waited out
 WAIT_MS = 60_000.0               # lock-step: every frame waits for its own feature (online == offline)
 
@@ -38,6 +39,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="", help="must match the checkpoint's (default: the checkpoint's)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     p.add_argument("--wire", default="fp32", help="fp32 (paper), fp16, int8-per-tensor, int8-per-channel")
+    p.add_argument("--fast", action=argparse.BooleanOptionalAction, default=True,
+                   help="the nodes' exact fast path (equal to eager within 1e-4; default on)")
     p.add_argument("--out", type=Path, default=Path("emiff_demo"), help="output folder (default ./emiff_demo)")
     p.add_argument("--frames", type=int, default=10, help="vehicle frames to replay, 0 = the whole split (default 10)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object on the last line")
@@ -46,6 +49,10 @@ def _parser() -> argparse.ArgumentParser:
 
 class DemoError(Exception):
     """A step that failed; one line saying which and where its log is."""
+
+
+class CheckpointUsage(DemoError):
+    """--checkpoint / --preset that cannot work: exit 2 before any process starts."""
 
 
 def ensure_data(data: Path | None) -> Path:
@@ -67,20 +74,25 @@ def check_checkpoint(checkpoint: str, preset: str):
     try:
         cfg, _, _ = load_checkpoint(checkpoint or None)
     except CheckpointError as e:
-        raise DemoError(f"--checkpoint: {e}") from None
+        raise CheckpointUsage(f"--checkpoint: {e}") from None
     if preset and preset != cfg.preset:
-        raise DemoError(f"--preset {preset!r} does not match the checkpoint's preset {cfg.preset!r}")
+        raise CheckpointUsage(f"--preset {preset!r} does not match the checkpoint's preset {cfg.preset!r}")
     return cfg
 
 
 def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) -> list:
     from emiff_cli.launch import Proc
+    from emiff_core.device import cores_available
     from msg_codec.ros_env import ros_env
     from replay.convert import GT_BOXES, TOPIC_TYPES
     py, env = sys.executable, ros_env()
+    # both nodes share this host's cores: half each (1 on 2 cores), so their thread teams never oversubscribe
+    # the cores (docs/realtime.md: 2 threads each were 2.4-6x slower than 1 each on a busy 2-core host).
     # lock-step: every frame must arrive, so the nodes read the replay RELIABLE (their default, best_effort,
     # is for camera drivers that publish with the sensor-data QoS)
-    node = ["-p", f"device:={a.device}", "-p", "sensor_qos:=reliable"]  # `-p x:=` (empty) parses as no value
+    threads = max(1, cores_available() // 2)
+    node = ["-p", f"device:={a.device}", "-p", "sensor_qos:=reliable", "-p", f"fast:={str(a.fast).lower()}",
+            "-p", f"threads:={threads}"]  # `-p x:=` (empty) parses as no value
     node += [arg for k in ("checkpoint", "preset") if getattr(a, k) for arg in ("-p", f"{k}:={getattr(a, k)}")]
     inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
     record = [FEATURE, DETECTIONS, DIAGNOSTICS, *inputs, GT_BOXES]
@@ -130,15 +142,17 @@ def summarize(mcap: Path, pairs, results_dir: Path) -> tuple[dict, object]:
     from emiff_core.results import read_results
     from replay.record_results import mcap_to_results, read_recording
     rec = read_recording(mcap)
-    vd = [f.diag or {} for f in rec.frames]
-    fused = sum(d.get("fused") == "1" for d in vd)
-    lat = {f"vehicle.{k}": _pct([float(d[k]) for d in vd if k in d])
+    vd = [f.diag.timings_ms for f in rec.frames if f.diag is not None]
+    fused = sum(f.diag is not None and f.diag.fused for f in rec.frames)
+    lat = {f"vehicle.{k}": _pct([d[k] for d in vd if k in d])
            for k in ("decode_ms", "prepare_ms", "model_ms", "frame_ms", "waited_ms")}
-    lat.update({f"infra.{k}": _pct([float(d[k]) for d in rec.infra_diag if k in d])
+    lat.update({f"infra.{k}": _pct([d.timings_ms[k] for d in rec.infra_diag if k in d.timings_ms])
                 for k in ("decode_ms", "prepare_ms", "model_ms", "encode_ms", "frame_ms")})
     feats = list(rec.features.values())
     res, _, _, _ = score(pairs, read_results(mcap_to_results(mcap, results_dir)), "dair")
-    return {"frames": len(rec.frames), "fused": fused, "vehicle_only": len(rec.frames) - fused,
+    diags = [f.diag for f in rec.frames if f.diag is not None]
+    counted = {k: diags[-1].count(k) if diags else 0 for k in ("frames_dropped", "frames_failed", "bad_features")}
+    return {"frames": len(rec.frames), "fused": fused, "vehicle_only": len(rec.frames) - fused, **counted,
             "feature_payload_bytes": float(np.mean([f[0] for f in feats])) if feats else 0.0,
             "feature_message_bytes": float(np.mean([f[1] for f in feats])) if feats else 0.0,
             "boxes_per_frame": float(np.mean([len(f.boxes) for f in rec.frames])) if rec.frames else 0.0,
@@ -168,6 +182,8 @@ def draw_frames(rec, pairs, cfg, out: Path) -> Path:
 def print_summary(s: dict) -> None:
     print(f"frames {s['frames']}: fused {s['fused']}, vehicle-only {s['vehicle_only']}; "
           f"{s['boxes_per_frame']:.1f} boxes per frame")
+    print(f"dropped frames {s['frames_dropped']} (incomplete, overload or lost: /diagnostics frames_dropped), "
+          f"failed frames {s['frames_failed']}, bad features {s['bad_features']}")
     print(f"feature: {s['feature_payload_bytes']:.0f} B tensor payload, {s['feature_message_bytes']:.0f} B per "
           f"serialized message")
     print(f"AP_3D@0.5 {s['ap_3d_0.5']:.2f}  AP_BEV@0.5 {s['ap_bev_0.5']:.2f}  (DAIR-V2X protocol, overall)")
@@ -182,6 +198,13 @@ def run(a) -> dict:
     from emiff_cli.launch import Launcher, exit_status
     from emiff_core.data import load_pairs
     from replay.convert import convert
+    from msg_codec.shm_clean import clean_dead_segments
+    n_files, n_bytes = clean_dead_segments()   # what processes killed earlier left in /dev/shm
+    if n_files:
+        print(f"emiff demo: removed {n_files} shared-memory files of dead processes ({n_bytes / 1e6:.0f} MB)",
+              file=sys.stderr)
+    from replay.out_path import check_output_dir
+    check_output_dir(a.out, datasets=[a.data] if a.data is not None else [])
     out = a.out.resolve()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -224,6 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("emiff demo: interrupted; every process was stopped", file=sys.stderr)
         return 130
+    except CheckpointUsage as e:
+        print(f"emiff demo: {e}", file=sys.stderr)
+        return 2
     except (DemoError, DatasetError, McapIOError, ValueError, OSError) as e:
         print(f"emiff demo: {e}", file=sys.stderr)
         return 1

@@ -1,7 +1,11 @@
 """Start several processes and stop them cleanly: the project's `ros2 launch` (spec/ros2_from_pypi.md §10).
 
 Each process gets its own session (Popen start_new_session=True), so a terminal Ctrl-C reaches only this
-launcher, which then stops the children itself in a known order. SIGINT/SIGTERM handlers only set a flag.
+launcher, which then stops the children itself in a known order. SIGINT/SIGTERM/SIGHUP handlers only set a
+flag (closing the terminal is a clean stop too). Signals go to the child's whole process group. Each child is
+started through a few lines of Python that set PR_SET_PDEATHSIG (prctl, through ctypes) to SIGTERM and then
+exec the command: if the launcher dies without stopping them (SIGKILL, a crash), the kernel sends every child
+SIGTERM, and the nodes and the recorder stop as on Ctrl-C (the recorder finalises its file).
 Shutdown starts on the flag or when any child exits: children are stopped in REVERSE start order, each
 SIGINT -> wait `int_grace_s` -> SIGTERM -> wait `term_grace_s` -> SIGKILL. The result is every child's
 exit code; `exit_status` is 0 only if each one is 0 or -SIGINT (a clean Ctrl-C).
@@ -15,7 +19,6 @@ import os
 import signal
 import subprocess
 import threading
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -30,6 +33,24 @@ class Proc:
     log: Path | None = None
     cwd: str | None = None
     popen: subprocess.Popen | None = field(default=None, repr=False)
+
+
+# Run in the child before the real command (argv: launcher pid, command...): the parent-death signal survives
+# execve; if the launcher is already gone (getppid changed), stop at once rather than run orphaned.
+_DIE_WITH_PARENT = (
+    "import ctypes, os, signal, sys\n"
+    "libc = ctypes.CDLL(None, use_errno=True)\n"
+    "if libc.prctl(1, int(signal.SIGTERM), 0, 0, 0) != 0:\n"      # 1 = PR_SET_PDEATHSIG (linux/prctl.h)
+    "    sys.exit(f'prctl(PR_SET_PDEATHSIG) failed: errno {ctypes.get_errno()}')\n"
+    "if os.getppid() != int(sys.argv[1]):\n"
+    "    sys.exit('launcher already gone')\n"
+    "os.execvp(sys.argv[2], sys.argv[2:])\n")
+
+
+def die_with_parent(cmd: list[str]) -> list[str]:
+    """`cmd` wrapped so that the child gets SIGTERM when this process dies (Linux)."""
+    import sys
+    return [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), *cmd]
 
 
 def exit_status(codes: dict[str, int | None]) -> int:
@@ -52,7 +73,7 @@ class Launcher:
     def start(self, proc: Proc) -> None:
         out = open(proc.log, "ab") if proc.log is not None else None
         try:
-            proc.popen = subprocess.Popen(proc.cmd, env=proc.env, cwd=proc.cwd, stdout=out,
+            proc.popen = subprocess.Popen(die_with_parent(proc.cmd), env=proc.env, cwd=proc.cwd, stdout=out,
                                           stderr=subprocess.STDOUT if out else None, start_new_session=True)
         finally:
             if out is not None:
@@ -66,7 +87,7 @@ class Launcher:
         """Start every process, wait for the flag, any exit or `until()`, stop all; returns the exit codes."""
         old = {}
         if threading.current_thread() is threading.main_thread():
-            old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+            old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
         try:
             for proc in self.procs:
                 if self.stop.is_set():
@@ -92,7 +113,7 @@ class Launcher:
             for sig, grace in ((signal.SIGINT, self.int_grace_s), (signal.SIGTERM, self.term_grace_s),
                                (signal.SIGKILL, None)):
                 try:
-                    os.kill(p.pid, sig)
+                    os.killpg(p.pid, sig)    # the child's own session: its group id is its pid
                 except ProcessLookupError:
                     break
                 try:
@@ -103,17 +124,3 @@ class Launcher:
         codes = {proc.name: (proc.popen.wait() if proc.popen is not None else None) for proc in self.procs}
         self.on_event("exit codes " + ", ".join(f"{k}={v}" for k, v in codes.items()))
         return codes
-
-
-def wait_for_line(path: Path, text: str, timeout_s: float, stop: threading.Event | None = None,
-                  alive: Callable[[], bool] | None = None) -> bool:
-    """True once `text` appears in the log file `path` (a child's readiness line), False on timeout,
-    stop or when `alive()` turns False."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not (stop is not None and stop.is_set()):
-        if Path(path).is_file() and text in Path(path).read_text(errors="replace"):
-            return True
-        if alive is not None and not alive():
-            return False
-        time.sleep(0.1)
-    return False

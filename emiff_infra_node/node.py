@@ -11,19 +11,22 @@ from __future__ import annotations
 
 import time
 
+import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage
 
-from emiff_core.model.detector import WIRES
+from emiff_core.device import torch_threads
 from emiff_infra_node import core
-from msg_codec.camera import camera_info_arrays, pose_to_T, stamp_to_ns
+from msg_codec.camera import camera_info_arrays, camera_info_r, join_camera, pose_to_T, stamp_to_ns
 from msg_codec.diagnostics import Level, diagnostic_array
 from msg_codec.errors import CodecError
 from msg_codec.feature_frame import frame_to_msg
 from msg_codec.params import Param, ParamError, at_least, declare, watch
 from msg_codec.qos import DIAGNOSTICS, FEATURE, SENSOR_QOS
+from msg_codec.quantize import WireSetting
+from msg_codec.rate_log import RateLimitedLog
 
 NAME = "emiff_infra_node"
 TOPICS = {"image": "infrastructure/camera/image/compressed", "info": "infrastructure/camera/camera_info",
@@ -32,12 +35,16 @@ PARAMS = (
     Param("checkpoint", "", "checkpoint file; '' = the shipped lite checkpoint"),
     Param("preset", "", "'' = the checkpoint's; otherwise must equal it"),
     Param("device", "cpu", "torch device: cpu, cuda, cuda:1"),
-    Param("wire", "fp32", "feature encoding on the link", runtime=True, choices=tuple(WIRES)),
+    Param("wire", "fp32", "feature encoding on the link", runtime=True, choices=WireSetting.NAMES),
     Param("zstd", False, "lossless zstd on the tensor payload", runtime=True),
-    Param("threads", 0, "torch intra-op threads, 0 = torch's default", at_least(0)),
+    Param("fast", True, "the exact fast path (BN folding, channels_last, jit; equal to eager within 1e-4)"),
+    Param("bf16", False, "conv-heavy modules in bf16: faster, NOT exact (docs/realtime.md); needs fast"),
+    Param("threads", 0, "torch intra-op threads, 0 = every core this process may use", at_least(0)),
     Param("sensor_qos", "best_effort", "camera and pose subscriptions: best_effort matches every publisher",
           choices=tuple(SENSOR_QOS)),
     Param("frame_id", "infrastructure_camera", "frame of the feature message (the roadside camera)"),
+    Param("sign_key", "", "'' = unsigned frames; a private key file of `emiff keygen`: every frame signed "
+          "(Ed25519, docs/reliability.md)"),
 )
 
 
@@ -48,14 +55,18 @@ class InfraNode(Node):
             p = declare(self, PARAMS)
         except ParamError as e:
             raise core.SetupError(str(e)) from None
-        if p["threads"] > 0:
-            import torch
-            torch.set_num_threads(p["threads"])
+        self.threads = torch_threads(p["threads"])
+        torch.set_num_threads(self.threads)
         self.wire_params = {"wire": p["wire"], "zstd": p["zstd"]}
         self.wire = core.parse_wire(p["wire"], p["zstd"])
         self.frame_id = p["frame_id"]
-        self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"])
-        self.info = None          # (K, (w, h)) of the latest camera_info
+        self.signer = core.load_signer(p["sign_key"])
+        self.errors = RateLimitedLog(self.get_logger().error)     # 10 lines at once, then one per second
+        self.frames_failed = 0
+        # loaded, warmed up and run on this thread, the executor's only one (emiff_core/model_thread.py: why)
+        self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"], fast=p["fast"],
+                                               warm=True, bf16=p["bf16"])
+        self.info = None          # (K, (w, h), S) of the latest camera_info (S: its r, the non-rigid residual)
         self.T_world_cam = None   # the latest camera pose
         self.seq = 0
         self.skipped = 0
@@ -71,7 +82,8 @@ class InfraNode(Node):
             self.create_subscription(cls, TOPICS[key], lambda msg, cb=cb: self._timed(cb, msg), sensor)
         watch(self, PARAMS, self.apply_param)
         self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} wire {self.wire.format} "
-                               f"on {p['device']}, sensor_qos {p['sensor_qos']}; "
+                               f"({'signed' if self.signer else 'unsigned'}) on {p['device']} (fast {p['fast']}, bf16 {p['bf16']}, {self.threads} threads), "
+                               f"sensor_qos {p['sensor_qos']}; "
                                f"{self.resolve_topic_name(TOPICS['image'])} -> {self.resolve_topic_name(TOPICS['feature'])}")
 
     def apply_param(self, name: str, value) -> None:
@@ -83,8 +95,10 @@ class InfraNode(Node):
         t0 = time.perf_counter()
         try:
             ran = cb(msg, t0)
-        except CodecError as e:  # a malformed camera_info or pose: one line, the node stays up
-            self.get_logger().error(f"{type(msg).__name__} at stamp {stamp_to_ns(msg.header.stamp)} dropped: {e}")
+        except Exception as e:  # noqa: BLE001 - any failure on one input costs that input, never the process
+            self.frames_failed += 1
+            self.errors("input", f"{type(msg).__name__} at stamp {stamp_to_ns(msg.header.stamp)} dropped "
+                                 f"({self.frames_failed} failed so far): {type(e).__name__}: {e}")
             ran = False
         if not ran:
             self.io_s += time.perf_counter() - t0
@@ -92,7 +106,7 @@ class InfraNode(Node):
 
     def on_info(self, msg: CameraInfo, _t0: float) -> bool:
         K, _, w, h = camera_info_arrays(msg)
-        self.info = (K, (w, h))
+        self.info = (K, (w, h), camera_info_r(msg))
         return False
 
     def on_pose(self, msg: PoseStamped, _t0: float) -> bool:
@@ -108,15 +122,22 @@ class InfraNode(Node):
                                       f"({self.skipped} skipped so far)")
             return False
         try:
-            inp = core.InfraInput(bytes(msg.data), self.info[0], self.info[1], self.T_world_cam, stamp)
+            T_world_cam = join_camera(self.T_world_cam, self.info[2])   # exact affine camera: pose + CameraInfo r
+            inp = core.InfraInput(bytes(msg.data), self.info[0], self.info[1], T_world_cam, stamp)
             out = core.run_infra(self.cfg, self.model, inp, self.seq, self.wire)
         except (CodecError, ValueError) as e:  # a bad image: skip the frame, stay up
-            self.get_logger().error(f"frame at stamp {stamp} skipped: {type(e).__name__}: {e}")
+            self.frames_failed += 1
+            self.errors("frame", f"frame at stamp {stamp} skipped ({self.frames_failed} failed so far): "
+                                 f"{type(e).__name__}: {e}")
             return True
-        self.pub.publish(frame_to_msg(out.frame, stamp, self.frame_id, self.wire.format))
+        data, fmt = out.frame, self.wire.format
+        if self.signer is not None:
+            data, fmt = self.signer.sign(data, fmt)
+        self.pub.publish(frame_to_msg(data, stamp, self.frame_id, fmt))
         self.seq += 1
         self.model_s += out.model_ms / 1e3
-        values = {**out.timings_ms, "payload_bytes": out.payload_bytes, "frame_bytes": len(out.frame),
+        values = {**out.timings_ms, "payload_bytes": out.payload_bytes, "frame_bytes": len(data),
+                  "signature_bytes": len(data) - len(out.frame), "frames_failed": self.frames_failed,
                   "seq": self.seq - 1, "skipped": self.skipped, "frame_ms": 1e3 * (time.perf_counter() - t0),
                   "busy_s": self.busy_s, "model_s": self.model_s, "io_s": self.io_s}
         t_diag = time.perf_counter()

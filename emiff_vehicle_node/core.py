@@ -9,7 +9,7 @@ model's float32 views hold well (emiff_core/model/views.py).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -31,12 +31,40 @@ class FeatureMismatch(ValueError):
     """A well-formed feature frame that this model cannot use (shape or padding of another preset)."""
 
 
-def load_model(checkpoint: str, preset: str, device: str) -> tuple[ModelConfig, VehicleHalf]:
-    """Checkpoint ('' = the shipped one) -> (cfg, VehicleHalf in eval mode on device); preset '' = the checkpoint's."""
+def load_model(checkpoint: str, preset: str, device: str, fast: bool = False,
+               warm: bool = False, bf16: bool = False) -> tuple[ModelConfig, VehicleHalf]:
+    """Checkpoint ('' = the shipped one) -> (cfg, VehicleHalf in eval mode on device); preset '' = the checkpoint's.
+    fast: the exact fast path (emiff_core/model/accelerate.py), bf16: its conv-heavy modules in bf16 (not
+    exact); warm: run two dummy frames (vehicle-only and
+    fused) so that the first real frame costs what every frame costs (and the fast path's traces are made)."""
     try:
-        return load_half_checkpoint(VehicleHalf, checkpoint, preset, device)
+        cfg, model = load_half_checkpoint(VehicleHalf, checkpoint, preset, device)
     except CheckpointError as e:
         raise SetupError(str(e)) from None
+    if bf16 and not fast:
+        raise SetupError("parameter bf16: needs fast:=true (the bf16 modules are part of the fast path)")
+    if fast:
+        from emiff_core.model.accelerate import FastOptions, accelerate
+        model = accelerate(model, FastOptions(bf16=bf16))
+    if warm:
+        warm_up(cfg, model)
+    return cfg, model
+
+
+def warm_up(cfg: ModelConfig, model: VehicleHalf) -> None:
+    """Two frames of a camera of exactly cfg.image_size looking along +x: vehicle-only, then fused."""
+    import cv2
+    w, h = cfg.image_size
+    jpeg = cv2.imencode(".jpg", np.zeros((h, w, 3), np.uint8))[1].tobytes()
+    K = np.array([[w, 0.0, w / 2], [0.0, w, h / 2], [0.0, 0.0, 1.0]])
+    cam_from_lidar = np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
+    T_world_cam = np.linalg.inv(cam_from_lidar)                       # T_world<-vehicle_lidar = identity
+    pad = padded_size(h, w, cfg.pad_divisor)
+    feature = InfraFeature(np.zeros((1, *expected_shape(cfg, pad)), np.float32), K, (1.0, 1.0), w, pad,
+                           T_world_cam, 0, 0, 0)
+    inp = VehicleInput(jpeg, K, T_world_cam, np.eye(4), 0)
+    for f in (None, feature) if cfg.use_infra else (None,):
+        run_vehicle(cfg, model, inp, f)
 
 
 def extrinsic(T_world_cam: np.ndarray, T_world_vehicle_lidar: np.ndarray) -> np.ndarray:
@@ -73,6 +101,8 @@ def decode_feature(data: bytes, cfg: ModelConfig, limits: Limits = Limits()) -> 
     if w0 < 1 or h0 < 1:
         raise FeatureMismatch(f"feature image_wh {fr.image_wh}: expected a positive image size")
     w, h = keep_ratio_size(w0, h0, tuple(cfg.image_size))
+    if w < 1 or h < 1:
+        raise FeatureMismatch(f"feature image_wh {fr.image_wh} resizes to {w}x{h}: expected both sides >= 1 pixel")
     pad = padded_size(h, w, cfg.pad_divisor)
     want = expected_shape(cfg, pad)
     if tuple(fr.pad_hw) != pad or t.shape[1:] != want:
@@ -80,6 +110,31 @@ def decode_feature(data: bytes, cfg: ModelConfig, limits: Limits = Limits()) -> 
                               f"preset {cfg.preset!r} gives pad_hw {pad} and tensor {want} (same preset on both nodes?)")
     return InfraFeature(t, fr.K, tuple(fr.scale_wh), w, pad, fr.T_world_cam, int(fr.stamp_ns),
                         len(data) - HEADER_SIZE - CRC_SIZE, len(data))
+
+
+def load_verifier(trusted_keys: str, window_ms: float):
+    """Parameters trusted_keys ('' = accept unsigned; else comma-separated .pub files) and replay_window_ms."""
+    if not trusted_keys.strip():
+        return None
+    from msg_codec.signing import KeyFileError, Verifier, load_public_keys
+    if not window_ms > 0:
+        raise SetupError(f"parameter replay_window_ms {window_ms}: expected a positive number of milliseconds")
+    try:
+        keys = load_public_keys([f.strip() for f in trusted_keys.split(",") if f.strip()])
+    except KeyFileError as e:
+        raise SetupError(f"parameter trusted_keys: {e}") from None
+    return Verifier(keys, int(window_ms * 1e6))
+
+
+def decode_feature_msg(fmt: str, data: bytes, cfg: ModelConfig, verifier=None) -> InfraFeature:
+    """A feature message (format, data): signature checked first when `verifier` is set, then decode_feature,
+    then the replay window (a frame is admitted only once it decoded). frame_bytes counts the signature."""
+    if verifier is None:
+        return decode_feature(data, cfg)
+    frame, kid = verifier.verify(data, fmt)
+    feature = decode_feature(frame, cfg)
+    verifier.admit(kid, feature.stamp_ns)
+    return replace(feature, frame_bytes=len(data))
 
 
 def view_batch(K: np.ndarray, E: np.ndarray, scale_wh, img_w: int, pad_hw, device) -> ViewBatch:

@@ -3,6 +3,8 @@
 
 Each pair gives 8 messages: vehicle image/camera_info/camera pose/vehicle pose and GT at the vehicle
 image_timestamp, infrastructure image/camera_info/camera pose at the infrastructure image_timestamp.
+A camera whose released calibration is not rigid travels as pose = the rigid frame of its left polar
+decomposition and CameraInfo r = the residual S (msg_codec/camera.py, docs/dataset.md).
 A pair's messages are sorted by log time; pairs follow data_info order (spec/dair_v2x.md §4), so a
 replay gives the frames in the order the evaluation uses. Metadata `emiff.convert` keeps the arguments
 and `emiff.pairs` the pair ids, so that a recording of the detections can be scored later.
@@ -10,21 +12,16 @@ and `emiff.pairs` the pair ids, so that a recording of the detections can be sco
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from replay.pairs_meta import METADATA_PAIRS, PairRow, encode_pairs  # noqa: F401  (METADATA_PAIRS: re-exported)
+from msg_codec.topics import (GT_BOXES, INFRA_CAM_POSE, INFRA_IMAGE, INFRA_INFO, VEHICLE_CAM_POSE, VEHICLE_IMAGE,
+                              VEHICLE_INFO, VEHICLE_POSE)
+
 # (topic, type) of every replay topic, in the order a pair writes them at equal stamps.
-VEHICLE_IMAGE = "/vehicle/camera/image/compressed"
-VEHICLE_INFO = "/vehicle/camera/camera_info"
-VEHICLE_CAM_POSE = "/vehicle/camera/pose"
-VEHICLE_POSE = "/vehicle/pose"
-INFRA_IMAGE = "/infrastructure/camera/image/compressed"
-INFRA_INFO = "/infrastructure/camera/camera_info"
-INFRA_CAM_POSE = "/infrastructure/camera/pose"
-GT_BOXES = "/ground_truth/boxes"
 TOPIC_TYPES: dict[str, str] = {
     INFRA_IMAGE: "sensor_msgs/msg/CompressedImage",
     INFRA_INFO: "sensor_msgs/msg/CameraInfo",
@@ -43,7 +40,6 @@ WORLD_FRAME = "world"
 
 TF_TYPE = "tf2_msgs/msg/TFMessage"       # /tf and /tf_static (msg_codec/tf.py)
 METADATA_CONVERT = "emiff.convert"
-METADATA_PAIRS = "emiff.pairs"
 
 
 def _image_msg(path: Path, stamp_ns: int, frame_id: str):
@@ -63,20 +59,22 @@ def pair_messages(pair) -> list[tuple[str, int, object]]:
     At one stamp the image comes last, after the poses and camera_info, as a camera driver and a
     localization source running ahead of it would deliver them: the nodes take the image as the trigger
     and use the latest camera_info and pose (docs/nodes.md)."""
-    from msg_codec.camera import camera_info_msg, pose_msg
+    from msg_codec.camera import camera_info_msg, pose_msg, split_camera
     from msg_codec.markers import boxes_to_marker_array
     v_ns = int(pair.vehicle_stamp_us) * 1000
     i_ns = int(pair.infra_stamp_us) * 1000
     vc, ic = pair.vehicle_cam, pair.infra_cam
+    # a camera calibrated as a non-rigid map travels as its rigid part (pose) and residual S (CameraInfo r)
+    (T_world_vc, S_v), (T_world_ic, S_i) = split_camera(vc.T_world_cam), split_camera(ic.T_world_cam)
     boxes = np.asarray(pair.gt_boxes, dtype=np.float64).reshape(-1, 7)  # (N, 7) vehicle_lidar
     out = [
         (VEHICLE_POSE, v_ns, pose_msg(pair.T_world_vehicle_lidar, v_ns, WORLD_FRAME)),
-        (VEHICLE_CAM_POSE, v_ns, pose_msg(vc.T_world_cam, v_ns, WORLD_FRAME)),
-        (VEHICLE_INFO, v_ns, camera_info_msg(vc.K, vc.D, vc.width, vc.height, v_ns, VEHICLE_CAMERA_FRAME)),
+        (VEHICLE_CAM_POSE, v_ns, pose_msg(T_world_vc, v_ns, WORLD_FRAME)),
+        (VEHICLE_INFO, v_ns, camera_info_msg(vc.K, vc.D, vc.width, vc.height, v_ns, VEHICLE_CAMERA_FRAME, S_v)),
         (GT_BOXES, v_ns, boxes_to_marker_array(boxes, np.ones(len(boxes)), v_ns, VEHICLE_LIDAR_FRAME, ns="car")),
         (VEHICLE_IMAGE, v_ns, _image_msg(Path(pair.vehicle_image), v_ns, VEHICLE_CAMERA_FRAME)),
-        (INFRA_CAM_POSE, i_ns, pose_msg(ic.T_world_cam, i_ns, WORLD_FRAME)),
-        (INFRA_INFO, i_ns, camera_info_msg(ic.K, ic.D, ic.width, ic.height, i_ns, INFRA_CAMERA_FRAME)),
+        (INFRA_CAM_POSE, i_ns, pose_msg(T_world_ic, i_ns, WORLD_FRAME)),
+        (INFRA_INFO, i_ns, camera_info_msg(ic.K, ic.D, ic.width, ic.height, i_ns, INFRA_CAMERA_FRAME, S_i)),
         (INFRA_IMAGE, i_ns, _image_msg(Path(pair.infra_image), i_ns, INFRA_CAMERA_FRAME)),
     ]
     return sorted(out, key=lambda m: m[1])
@@ -92,10 +90,9 @@ def register_tf(writer):
 
 
 def pairs_metadata(pairs) -> dict[str, str]:
-    """Pair ids per vehicle stamp, as JSON: [[vehicle_stamp_ns, vehicle_id, infra_id, infra_stamp_ns], ...]."""
-    rows = [[int(p.vehicle_stamp_us) * 1000, p.vehicle_id, p.infra_id, int(p.infra_stamp_us) * 1000] for p in pairs]
-    return {"columns": "vehicle_stamp_ns,vehicle_id,infra_id,infra_stamp_ns", "pairs": json.dumps(rows),
-            "count": str(len(rows))}
+    """The `emiff.pairs` record of these pairs (replay/pairs_meta.py)."""
+    return encode_pairs([PairRow(int(p.vehicle_stamp_us) * 1000, p.vehicle_id, p.infra_id,
+                                 int(p.infra_stamp_us) * 1000) for p in pairs])
 
 
 def convert(root: str | Path, out: str | Path, split: str = "all", split_file: str | None = None,
@@ -106,7 +103,13 @@ def convert(root: str | Path, out: str | Path, split: str = "all", split_file: s
     from replay.mcap_io import McapWriter
     from replay.progress import Progress
 
+    from emiff_core.data import DatasetError
+    from replay.out_path import check_output
+    check_output(out, inputs=[root], datasets=[root])
     pairs = load_pairs(root, split=split, split_file=split_file, async_k=async_k, limit=limit)
+    if not pairs:    # an empty split, ids missing from the data, every pair dropped by --async-k
+        raise DatasetError(Path(root) / "cooperative" / "data_info.json", f"split {split!r}",
+                           f"at least one pair (async_k {async_k})", "none")
     args = {"root": str(Path(root).resolve()), "split": split, "split_file": str(split_file or ""),
             "async_k": str(async_k), "limit": "" if limit is None else str(limit)}
     with McapWriter(out, library="emiff convert") as writer:
@@ -148,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     a = _parser().parse_args(argv)
     from emiff_core.data import DatasetError
     from replay.mcap_io import McapIOError
+    from replay.out_path import OutputPathError
     if a.limit is not None and a.limit < 1:
         print(f"emiff convert: --limit {a.limit}: expected a positive number of pairs", file=sys.stderr)
         return 2
@@ -156,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         writer = convert(a.root, a.out, a.split, a.split_file, a.async_k, a.limit, progress=not a.no_progress)
-    except DatasetError as e:
+    except (DatasetError, OutputPathError) as e:
         print(f"emiff convert: {e}", file=sys.stderr)
         return 2
     except McapIOError as e:

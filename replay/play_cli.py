@@ -39,16 +39,23 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"replace {VEHICLE_POSE} by poses resampled at HZ (a localization stream)")
     p.add_argument("--pose-offset-ms", type=float, default=0.0,
                    help="with --pose-rate: the resampled stamps start this far after each scene's first image")
+    p.add_argument("--start-at", type=int, default=None, metavar="WALL_NS",
+                   help="send the first message at this time.time_ns() (two replays in step, e.g. one per host)")
+    p.add_argument("--shift-stamps", action="store_true",
+                   help="with --start-at: header.stamp += WALL_NS - first log time (wall-clock stamps, frames intact)")
     return p
 
 
 def _options(a: argparse.Namespace) -> PlayOptions:
-    for name, value, ok in (("--rate", a.rate, a.rate > 0), ("--start", a.start, a.start >= 0),
+    for name, value, ok in (("--rate", a.rate, 1e-6 <= a.rate <= 1e9), ("--start", a.start, 0 <= a.start <= 1e9),
                             ("--limit", a.limit, a.limit is None or a.limit > 0),
                             ("--lock-timeout", a.lock_timeout, a.lock_timeout > 0),
-                            ("--wait-subscribers", a.wait_subscribers, a.wait_subscribers >= 0)):
+                            ("--wait-subscribers", a.wait_subscribers, a.wait_subscribers >= 0),
+                            ("--start-at", a.start_at, a.start_at is None or a.start_at > 0)):
         if not ok:
-            raise ValueError(f"{name} {value}: expected a positive number")
+            raise ValueError(f"{name} {value}: expected a positive number (--rate in [1e-6, 1e9], --start at most 1e9 s)")
+    if a.shift_stamps and (a.start_at is None or a.restamp):
+        raise ValueError("--shift-stamps needs --start-at WALL_NS and excludes --restamp")
     if a.pose_rate is not None and (a.pose_rate <= 0 or a.restamp):
         raise ValueError(f"--pose-rate {a.pose_rate}: expected a positive rate in Hz, and no --restamp with it")
     if a.namespace and not re_namespace(a.namespace):
@@ -57,7 +64,8 @@ def _options(a: argparse.Namespace) -> PlayOptions:
                        lock_step=a.lock_step, lock_type=a.lock_type, lock_timeout_s=a.lock_timeout,
                        wait_subscribers_s=a.wait_subscribers, topics=a.topics, restamp=a.restamp,
                        min_readers=parse_readers(a.readers), qos=parse_qos(a.qos), namespace=a.namespace.rstrip("/"),
-                       pose_rate_hz=a.pose_rate, pose_offset_ms=a.pose_offset_ms)
+                       pose_rate_hz=a.pose_rate, pose_offset_ms=a.pose_offset_ms, start_at_ns=a.start_at,
+                       shift_stamps=a.shift_stamps)
 
 
 def re_namespace(ns: str) -> bool:

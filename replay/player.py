@@ -13,10 +13,14 @@ as --readers TOPIC=N asks, e.g. a node and a recorder on one topic), so no frame
 node's detections), counting timeouts; the clock is paused while waiting. The wait starts once that vehicle
 frame is out (the image's camera_info and poses too; the whole pair for converter files), since a responder
 needs all of them.
+--start-at WALL_NS sends the first message at that wall-clock time (time.time_ns()), so two replays on two
+hosts (`emiff link`: one per side) play in step; with --shift-stamps every header.stamp moves by the same
+amount (WALL_NS - the first log time), so stamps are wall-clock times on both sides and receivers on the
+other host measure latency against them, while messages of one frame keep equal stamps.
 """
 from __future__ import annotations
 
-import json
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -24,6 +28,7 @@ from dataclasses import dataclass, field
 
 from rclpy.qos import ReliabilityPolicy
 
+from msg_codec.topics import CLOCK as CLOCK_TOPIC
 from replay.convert import VEHICLE_IMAGE, VEHICLE_POSE
 from replay.mcap_io import McapIOError, RawMessage, iter_raw, message_stamp_ns, msg_class, read_summary
 
@@ -47,6 +52,8 @@ class PlayOptions:
     topics: list[str] | None = None
     restamp: bool = False
     min_readers: dict[str, int] = field(default_factory=dict)   # topic -> readers to wait for (else 1)
+    start_at_ns: int | None = None      # wall clock (time.time_ns) of the first message
+    shift_stamps: bool = False          # header.stamp += start_at_ns - first log time (needs start_at_ns)
     qos: dict[str, str] = field(default_factory=dict)   # topic ('' = every topic) -> profile name (QOS_CHOICES)
     namespace: str = ""
     pose_rate_hz: float | None = None
@@ -67,6 +74,12 @@ class PlayStats:
         return (f"replay summary: messages={sum(self.published.values())} vehicle_frames={self.vehicle_frames} "
                 f"passes={self.passes} lock_waits={self.lock_waits} lock_timeouts={self.lock_timeouts} "
                 f"lock_stale={self.lock_stale} elapsed_s={self.elapsed_s:.2f}")
+
+
+def cdr_stamp_ns(data: bytes) -> int:
+    """header.stamp of a CDR message whose first field is a std_msgs/Header (layout as in restamp_cdr)."""
+    order = "little" if data[1] & 1 else "big"
+    return int.from_bytes(data[4:8], order, signed=True) * 1_000_000_000 + int.from_bytes(data[8:12], order)
 
 
 def restamp_cdr(data: bytes, stamp_ns: int) -> bytes:
@@ -90,20 +103,37 @@ class _Restamper:
         self.header_first = bool(fields) and fields[0] == ("header", "std_msgs/Header")
         self.markers = type_name == "visualization_msgs/msg/MarkerArray"
 
-    def __call__(self, data: bytes) -> tuple[bytes, int]:
-        """(restamped bytes, the stamp): the wall time is read as late as possible before publish."""
+    def __call__(self, data: bytes, stamp: int) -> tuple[bytes, int]:
+        """(bytes with header stamp(s) := stamp, stamp)."""
         if self.header_first:
-            stamp = time.time_ns()
             return restamp_cdr(data, stamp), stamp
         if self.markers:
             from rclpy.serialization import deserialize_message, serialize_message
             from msg_codec.camera import ns_to_stamp
             msg = deserialize_message(data, self.cls)
-            stamp = time.time_ns()
             for m in msg.markers:
                 m.header.stamp = ns_to_stamp(stamp)
             return serialize_message(msg), stamp
-        return data, time.time_ns()  # no stamp to rewrite
+        return data, stamp  # no stamp to rewrite
+
+
+class _FrameClock:
+    """--restamp: one wall-time stamp per recorded stamp, so that the messages of one frame (image, camera_info,
+    poses: equal stamps in the file) keep equal stamps and still pair exactly; read when the first of them goes
+    out. Remembers the last 256 recorded stamps."""
+
+    def __init__(self, keep: int = 256):
+        self._map: dict[tuple[int, int], int] = {}
+        self._keep = keep
+
+    def __call__(self, recorded_ns: tuple[int, int]) -> int:
+        """(pass, recorded stamp) -> the wall-time stamp of that frame in that pass."""
+        stamp = self._map.get(recorded_ns)
+        if stamp is None:
+            stamp = self._map[recorded_ns] = time.time_ns()
+            if len(self._map) > self._keep:
+                self._map.pop(next(iter(self._map)))
+        return stamp
 
 
 class _LockStep:
@@ -141,11 +171,8 @@ def _vehicle_stamps(pairs_meta: dict[str, str] | None, path: str) -> list[int]:
     """Vehicle stamps from the converter's `emiff.pairs` metadata (replay/convert.py), [] without it."""
     if pairs_meta is None:
         return []
-    try:
-        return [int(row[0]) for row in json.loads(pairs_meta["pairs"])]
-    except (KeyError, ValueError, TypeError, IndexError) as e:
-        raise McapIOError(f"{path}: metadata emiff.pairs is malformed ({e!r}); expected a JSON list of "
-                          f"[vehicle_stamp_ns, vehicle_id, infra_id, infra_stamp_ns]") from e
+    from replay.pairs_meta import decode_pairs
+    return [row.vehicle_stamp_ns for row in decode_pairs(pairs_meta, path)]
 
 
 class Player:
@@ -154,7 +181,9 @@ class Player:
         from replay.mcap_io import read_metadata
         from msg_codec.qos import CLOCK
         self.node, self.path, self.opts, self.stop = node, path, opts, stop
-        self.summary = read_summary(path)
+        self.summary = read_summary(path)   # a full checked pass: a corrupt file fails before anything is published
+        if self.summary.note:
+            print(f"emiff replay: {self.summary.note}", file=sys.stderr, flush=True)
         types = self.summary.topic_types()
         missing = [t for t in (opts.topics or []) if t not in types]
         if missing:
@@ -171,10 +200,16 @@ class Player:
         self.pubs = {t: node.create_publisher(msg_class(types[t]), opts.namespace + t, self.qos[t]) for t in self.topics}
         self.poses = self._resampled_poses()
         self.restampers = {t: _Restamper(types[t]) for t in self.topics} if opts.restamp else {}
+        self.frame_clock = _FrameClock()
+        span_s = (self.summary.end_ns - self.summary.start_ns) / 1e9
+        if opts.start_s > span_s:
+            raise McapIOError(f"--start {opts.start_s:g} s: past the end of {path} (it spans {span_s:.3f} s)")
+        self.header_first = {t: _Restamper(types[t]).header_first for t in self.topics} if opts.shift_stamps else {}
+        self.shift_ns = 0   # set in run(): start_at_ns - first log time, with --shift-stamps
         self.clock_pub = None
         if opts.clock:
             from rosgraph_msgs.msg import Clock
-            self.clock_pub = node.create_publisher(Clock, "/clock", CLOCK)
+            self.clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, CLOCK)
         self.lock = _LockStep(node, opts.lock_step, opts.lock_type) if opts.lock_step else None
         self.stats = PlayStats()
 
@@ -236,7 +271,11 @@ class Player:
             if self.lock is not None and self.lock.sub.get_publisher_count() == 0:
                 out.append(f"{self.opts.lock_step} (lock-step, no publisher)")
             return out
+        said: list[str] = []
         while not self.stop.is_set() and time.monotonic() < deadline and lonely():
+            if lonely() != said:   # say so whenever the matched readers change: a user sees what is missing
+                said = lonely()
+                self.node.get_logger().info(f"waiting for readers on {', '.join(said)}")
             self.stop.wait(0.05)
         if any(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in self.qos.values()) and not lonely():
             # a BEST_EFFORT sample sent before the reader has matched this writer in turn is lost (nothing is
@@ -264,6 +303,9 @@ class Player:
         start_ns = self.summary.start_ns + int(self.opts.start_s * 1e9)
         pass_span = self._pass_span_ns(start_ns)
         t0_wall = time.monotonic_ns()
+        if self.opts.start_at_ns is not None:   # the same instant for every replay given this WALL_NS
+            t0_wall += self.opts.start_at_ns - time.time_ns()
+            self.shift_ns = self.opts.start_at_ns - start_ns if self.opts.shift_stamps else 0
         while not self.stop.is_set() and not self._limit_reached():
             offset = self.stats.passes * pass_span  # log-time offset of this pass
             t0_wall = self._play_pass(start_ns, offset, t0_wall)
@@ -355,7 +397,10 @@ class Player:
         """Publish the raw bytes (restamped when asked); returns the stamp that went out."""
         data, stamp = msg.data, msg.log_time_ns
         if self.opts.restamp:  # publish wall time: receivers measure latency against it
-            data, stamp = self.restampers[msg.topic](data)
+            data, stamp = self.restampers[msg.topic](data, self.frame_clock((self.stats.passes, msg.log_time_ns)))
+        elif self.shift_ns and self.header_first[msg.topic]:
+            stamp = cdr_stamp_ns(data) + self.shift_ns
+            data = restamp_cdr(data, stamp)
         self.pubs[msg.topic].publish(data)
         self.stats.published[msg.topic] += 1
         return stamp

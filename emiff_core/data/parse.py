@@ -7,16 +7,18 @@ becomes a DatasetError naming both (errors.py).
 from __future__ import annotations
 
 import json
+import os
+import stat
 import math
 from pathlib import Path
 
 import numpy as np
 
 from emiff_core.data.errors import DatasetError
-from emiff_core.geometry.transforms import make_T, nearest_rotation
+from emiff_core.geometry.transforms import make_T
 
-# A calibration rotation stored with 4 digits is off by ~1e-4; anything worse is not a rotation.
-_MAX_ROTATION_DEVIATION = 0.05
+# |det| below this is a singular (unusable) calibration matrix; released ones have det 0.81 .. 1.
+_MIN_DET = 1e-6
 
 
 def describe(value: object) -> str:
@@ -48,22 +50,63 @@ def nested_shape(value: list) -> tuple[int, ...] | None:
     return (len(value),) + inner[0]
 
 
-def read_json(path: Path, origin: str = "") -> object:
-    """Parse one file; `origin` says who referred to it (shown when it is missing)."""
+MAX_JSON_BYTES = 512 * 2**20   # the largest DAIR-V2X-C data_info is ~10 MB
+MAX_INT_DIGITS = 20            # JSON integers: stamps in microseconds have 16 digits
+MAX_MAGNITUDE = 1e16           # any number; tighter ranges for stamps and poses below
+MAX_POSITION_M = 1e7           # translations of a pose (DAIR world coordinates are thousands of metres)
+MAX_STAMP_US = 4_102_444_800_000_000   # 2100-01-01: integer nanoseconds stay far inside int64
+
+
+def check_regular(path: Path, what: str, origin: str = "", kind: str = "file") -> None:
+    """A regular file (not a FIFO, device or folder), or a DatasetError; a missing one names who referred to it."""
     try:
-        with open(path, "rb") as f:
-            data = f.read()
+        st = os.stat(path)
     except FileNotFoundError:
-        raise DatasetError(path, "(file)", "an existing file" + (f" (named by {origin})" if origin else ""),
+        raise DatasetError(path, what, f"an existing {kind}" + (f" (named by {origin})" if origin else ""),
                            "no such file") from None
     except OSError as exc:
-        raise DatasetError(path, "(file)", "a readable file", exc.strerror or type(exc).__name__) from None
+        raise DatasetError(path, what, f"a readable {kind}", exc.strerror or type(exc).__name__) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise DatasetError(path, what, f"a regular {kind}", "a folder" if stat.S_ISDIR(st.st_mode) else
+                           "a FIFO, socket or device")
+
+
+def _json_int(digits: str) -> int:
+    if len(digits.lstrip("-")) > MAX_INT_DIGITS:
+        raise _JsonLimit(f"an integer of {len(digits.lstrip('-'))} digits (at most {MAX_INT_DIGITS})")
+    return int(digits)
+
+
+def _json_constant(name: str):
+    raise _JsonLimit(f"{name} (not JSON)")
+
+
+class _JsonLimit(ValueError):
+    pass
+
+
+def read_json(path: Path, origin: str = "") -> object:
+    """Parse one file; `origin` says who referred to it (shown when it is missing). Regular files only, at most
+    MAX_JSON_BYTES, integers of at most MAX_INT_DIGITS digits, no NaN/Infinity, nesting as deep as Python's
+    parser allows (a deeper file is one line, not a RecursionError)."""
+    check_regular(path, "(file)", origin)
     try:
-        return json.loads(data)
+        with open(path, "rb") as f:
+            data = f.read(MAX_JSON_BYTES + 1)
+    except OSError as exc:
+        raise DatasetError(path, "(file)", "a readable file", exc.strerror or type(exc).__name__) from None
+    if len(data) > MAX_JSON_BYTES:
+        raise DatasetError(path, "(file)", f"a JSON file of at most {MAX_JSON_BYTES} B", "a larger file")
+    try:
+        return json.loads(data, parse_int=_json_int, parse_constant=_json_constant)
     except json.JSONDecodeError as exc:
         raise DatasetError(path, "(json)", "valid JSON", f"{exc.msg} at line {exc.lineno} column {exc.colno}") from None
     except UnicodeDecodeError:
         raise DatasetError(path, "(json)", "UTF-8 JSON text", "undecodable bytes") from None
+    except _JsonLimit as exc:
+        raise DatasetError(path, "(json)", "numbers within the reader's limits", str(exc)) from None
+    except RecursionError:
+        raise DatasetError(path, "(json)", "JSON nested a few levels deep", "nesting too deep to parse") from None
 
 
 def read_json_list(path: Path, origin: str = "") -> list:
@@ -101,10 +144,10 @@ def number(value: object, path: Path, name: str) -> float:
         raise DatasetError(path, name, "a number", describe(value))
     try:
         out = float(value)
-    except ValueError:
-        raise DatasetError(path, name, "a number", describe(value)) from None
-    if not math.isfinite(out):
-        raise DatasetError(path, name, "a finite number", describe(value))
+    except (ValueError, OverflowError):
+        raise DatasetError(path, name, "a number", describe(value)[:80]) from None
+    if not math.isfinite(out) or abs(out) > MAX_MAGNITUDE:
+        raise DatasetError(path, name, f"a finite number of magnitude at most {MAX_MAGNITUDE:g}", describe(value)[:80])
     return out
 
 
@@ -182,37 +225,49 @@ def vector3(value: object, path: Path, name: str) -> np.ndarray:
     raise DatasetError(path, name, "a 3x1 or 3 list of numbers", describe(value))
 
 
-def rotation(value: object, path: Path, name: str) -> np.ndarray:
-    """(3,3) proper rotation. Released rotations carry few digits, so they are orthonormalised here with
-    nearest_rotation (SVD), as ARCHITECTURE.md §3 asks; matrices far from a rotation are rejected."""
-    R = matrix(value, 3, 3, path, name)
-    nearest = nearest_rotation(R)
-    # a reflection (det < 0) is >= 1 away from every rotation, so this one test rejects it too
-    deviation = float(np.abs(R - nearest).max())
-    if deviation > _MAX_ROTATION_DEVIATION:
-        raise DatasetError(path, name, f"a rotation matrix (within {_MAX_ROTATION_DEVIATION} of one)",
-                           f"one {deviation:.3g} away, det {np.linalg.det(R):.3g}")
-    return nearest
+def linear_map(value: object, path: Path, name: str) -> np.ndarray:
+    """(3,3) "rotation" of a calibration file exactly as released (float64, not orthonormalised).
+
+    Released matrices need not be rotations (the infrastructure virtuallidar_to_camera has det ~0.81,
+    docs/dataset.md), so only what makes a map unusable is refused: a singular matrix or a reflection
+    (det <= 0). Non-finite values are refused by matrix().
+    """
+    A = matrix(value, 3, 3, path, name)
+    det = float(np.linalg.det(A))
+    if not det > _MIN_DET:
+        what = "singular" if abs(det) <= _MIN_DET else "a reflection"
+        raise DatasetError(path, name, "an invertible 3x3 map with det > 0 (used as released)",
+                           f"det {det:.3g} ({what})")
+    return A
 
 
-def rigid(obj: object, path: Path, prefix: str = "") -> np.ndarray:
-    """(4,4) map p' = R p + t from {"rotation": 3x3, "translation": 3x1}; R orthonormalised (rotation())."""
-    R = rotation(field(obj, "rotation", path, prefix), path, prefix + "rotation")
+def affine(obj: object, path: Path, prefix: str = "") -> np.ndarray:
+    """(4,4) map p' = A p + t from {"rotation": 3x3, "translation": 3x1}, A exactly as released."""
+    A = linear_map(field(obj, "rotation", path, prefix), path, prefix + "rotation")
     t = vector3(field(obj, "translation", path, prefix), path, prefix + "translation")
-    return make_T(R, t)
+    if np.abs(t).max() > MAX_POSITION_M:
+        raise DatasetError(path, prefix + "translation", f"metres within {MAX_POSITION_M:g} of the origin",
+                           describe(t.tolist()))
+    return make_T(A, t)
 
 
 def stamp_us(value: object, path: Path, name: str) -> int:
     """Integer microseconds from a string or number ("1626247179676000")."""
-    if isinstance(value, str):
+    out = None
+    if isinstance(value, str) and len(value.strip()) <= MAX_INT_DIGITS:
         try:
-            return int(value.strip())
+            out = int(value.strip())
         except ValueError:
             pass  # "1626247179676000.0" and the like go through float() below
-    out = number(value, path, name)
-    if out != int(out):
-        raise DatasetError(path, name, "an integer timestamp in microseconds", describe(value))
-    return int(out)
+    if out is None:
+        f = number(value, path, name)
+        if f != int(f):
+            raise DatasetError(path, name, "an integer timestamp in microseconds", describe(value))
+        out = int(f)
+    if not 0 <= out <= MAX_STAMP_US:
+        raise DatasetError(path, name, f"a timestamp in microseconds in [0, {MAX_STAMP_US}] (before 2100)",
+                           describe(value)[:80])
+    return out
 
 
 def frame_id(rel_path: object, path: Path, name: str) -> str:

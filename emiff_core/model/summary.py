@@ -14,14 +14,14 @@ weights, which mmcv's counter skips (spec/emiff_model.md §11).
 """
 from __future__ import annotations
 
-import argparse
-import json
 import math
 
 import torch
 from torch import Tensor, nn
 
-from .config import PRESETS, VARIANTS, ModelConfig, resolve
+from msg_codec.quantize import WireSetting
+
+from .config import SWITCHES, ModelConfig
 from .dcn import DeformConv2d
 from .detector import EmiffDetector, PairBatch
 from .views import ViewBatch
@@ -135,23 +135,24 @@ def summarize(cfg: ModelConfig) -> dict:
         hooks += [leaf.register_forward_hook(on_leaf(name)) for leaf in top.modules()]
     if model.infra is not None:
         hooks.append(model.infra.register_forward_hook(keep("f_T", pre=False)))
-    hooks.append(model.vehicle.neck3d.register_forward_pre_hook(keep("V", pre=True)))
+    hooks.append(model.vehicle.neck3d.register_forward_pre_hook(keep("V", pre=True)))   # (BEV: the vehicle's)
     with torch.no_grad():
         model(example_batch(cfg, 1, "meta"))
     for h in hooks:
         h.remove()
-    in_3d = ("vehicle.neck3d", "vehicle.head")
+    in_3d = ("vehicle.neck3d", "vehicle.neck3d_i", "vehicle.head")
     dcn_w = sum(m.weight.numel() for m in model.modules() if isinstance(m, DeformConv2d))
     p_total = _params(model)
-    p_2d = p_total - sum(rows[n]["params"] for n in in_3d)
+    p_2d = p_total - sum(rows[n]["params"] for n in in_3d if n in rows)
     f_T = extra.get("f_T")
     ordered = [rows[n] for n in dict.fromkeys(order)] + [r for n, r in rows.items() if n not in order]
     return {
-        "preset": cfg.preset, "variant": cfg.variant, "image_wh": list(cfg.image_size),
+        "preset": cfg.preset, "variant": cfg.variant, "switches": {k: getattr(cfg, k) for k in SWITCHES},
+        "ccr": cfg.ccr, "scr": cfg.scr, "pad_divisor": cfg.pad_divisor, "image_wh": list(cfg.image_size),
         "padded_hw": list(input_geometry(cfg)[2]),
         "params_total": p_total, "params_2d": p_2d, "params_2d_paper": p_2d - dcn_w,
         "transmitted_shape": list(f_T.shape) if f_T is not None else None,
-        "transmitted_bytes": f_T.numel() * 4 if f_T is not None else 0,
+        "transmitted_bytes": WireSetting().tensor_bytes(tuple(f_T.shape)) if f_T is not None else 0,   # fp32
         "volume_shape": list(extra["V"].shape), "macs_total": sum(r["macs"] for r in rows.values()),
         "macs_2d": sum(r["macs"] for n, r in rows.items() if n not in in_3d),
         "macs": {r["module"]: r["macs"] for r in ordered}, "modules": ordered,
@@ -159,7 +160,8 @@ def summarize(cfg: ModelConfig) -> dict:
 
 
 def format_table(s: dict) -> str:
-    lines = [f"EMIFF preset {s['preset']}, variant {s['variant']}, image {s['image_wh'][0]}x{s['image_wh'][1]} "
+    on = [k for k, v in s["switches"].items() if v is True] + [f"infra_scales={s['switches']['infra_scales']}"]
+    lines = [f"EMIFF preset {s['preset']}, variant {s['variant']} ({', '.join(on)}), image {s['image_wh'][0]}x{s['image_wh'][1]} "
              f"(padded {s['padded_hw'][1]}x{s['padded_hw'][0]}), batch 1, meta device",
              "", "| module | output shape | params | GMACs |", "|---|---|---:|---:|"]
     lines += [f"| {r['module']} | {r['shape']} | {r['params']:,} | {r['macs'] / 1e9:.3f} |" for r in s["modules"]]
@@ -170,28 +172,3 @@ def format_table(s: dict) -> str:
               "(conv/linear/deform/BN; grid_sample, pooling, upsampling not counted)",
               f"transmitted f_T: {s['transmitted_shape']} = {s['transmitted_bytes']:,} B as fp32"]
     return "\n".join(lines)
-
-
-def _image(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--image {text!r}: expected WxH, e.g. 960x540") from None
-    if w <= 0 or h <= 0:
-        raise argparse.ArgumentTypeError(f"--image {text!r}: width and height must be positive")
-    return w, h
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="emiff model", description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default="paper", choices=list(PRESETS))
-    p.add_argument("--variant", default="emiff", choices=list(VARIANTS))
-    p.add_argument("--image", type=_image, default=None, help="resize target WxH (default: the preset's)")
-    p.add_argument("--json", action="store_true", help="also print one JSON object as the last line")
-    args = p.parse_args(argv)
-    over = {"image_size": args.image} if args.image else {}
-    s = summarize(resolve(args.preset, args.variant, **over))
-    print(format_table(s))
-    if args.json:
-        print(json.dumps({k: v for k, v in s.items() if k != "modules"}))
-    return 0

@@ -112,16 +112,18 @@ def test_best_effort_driver_drives_both_nodes_and_the_recording_replays_fused(ro
         # replayed (with the recorded QoS) to a fresh vehicle node: every frame fuses again
         vehicle2 = start_node("vehicle", ros_domain, tmp_path / "vehicle2.log", {**be, "wait_ms": WAIT_MS})
         wait_ready(vehicle2, tmp_path / "vehicle2.log")
-        n_live, n_diag = len(bus.got[DETECTIONS]), len(bus.got[DIAGNOSTICS])
+        n_diag = len(bus.got[DIAGNOSTICS])
         res = subprocess.run([*EMIFF, "replay", str(rec_path), "--wait-subscribers", "120"], env=ros_domain,
                              cwd=REPO, capture_output=True, text=True, timeout=300)
         assert res.returncode == 0, res.stderr[-3000:]
         assert "not published (message package not installed): /tf" in res.stdout + res.stderr
-        bus.wait_count(DETECTIONS, n_live + len(stamps), timeout_s=120)
-        time.sleep(2.0)                                           # pair 0, if recorded more than once
-        replayed = {r.stamp_ns: vehicle_diag(r) for r in bus.got[DIAGNOSTICS][n_diag:]
+
+        def replayed_now() -> dict[int, dict[str, str]]:
+            return {r.stamp_ns: vehicle_diag(r) for r in bus.got[DIAGNOSTICS][n_diag:]
                     if r.msg.status[0].name == "emiff_vehicle_node"}
-        assert set(stamps) <= set(replayed)
+        # every replayed frame (pair 0 may have been recorded more than once: the warm-up)
+        assert bus.wait_for(lambda: set(stamps) <= set(replayed_now()), 120), sorted(replayed_now())
+        replayed = replayed_now()
         assert all(d["fused"] == "1" for d in replayed.values()), replayed
     finally:
         codes = [stop(p) for p in (infra, vehicle, vehicle2) if p is not None]

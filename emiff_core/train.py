@@ -444,7 +444,8 @@ def main(argv: list[str] | None = None) -> int:
     from emiff_core.checkpoint import CheckpointError
     from emiff_core.data.errors import DatasetError
     for name, value in (("--epochs", args.epochs), ("--batch-size", args.batch_size), ("--repeat", args.repeat)):
-        if value < 1:   # 0 epochs would exit 0 with nothing written; batch size 0 a DataLoader traceback
+        if value is not None and value < 1:   # 0 epochs would exit 0 with nothing written; batch size 0 a
+            # DataLoader traceback (None: the preset's default)
             print(f"emiff train: {name} {value}: expected an integer >= 1", file=sys.stderr)
             return 2
     from emiff_core.data.pipeline import ImageError

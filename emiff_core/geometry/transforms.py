@@ -37,16 +37,6 @@ def transform_points(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return pts @ T[:3, :3].T + T[:3, 3]
 
 
-def nearest_rotation(R: np.ndarray) -> np.ndarray:
-    """Closest proper rotation to R in the Frobenius norm (SVD).
-
-    Used only where a true rotation is needed (a quaternion); never to "repair" a calibration matrix.
-    """
-    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
-
-
 def project(K: np.ndarray, T_cam_src: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Project (N,3) points of frame src into pixels: returns uv (N,2) and depth (N,).
 

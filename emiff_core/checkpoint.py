@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from emiff_core.errors import EmiffCoreError
 from emiff_core.model.config import ModelConfig
 
 FORMAT = "emiff-checkpoint"
@@ -21,7 +22,7 @@ VERSION = 1
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "lite_synthetic.pt"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(EmiffCoreError):
     """A checkpoint file that is missing, unreadable or not in this format."""
 
 

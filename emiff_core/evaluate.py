@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from emiff_core.errors import EmiffCoreError
 from emiff_core.geometry.boxes import boxes_from_dair_corners, corners_mmdet3d
 from emiff_core.geometry.iou import PERM_DAIR, PERM_MMDET3D, paired_iou_corners
 
@@ -57,7 +58,7 @@ CAR_LABEL = 2                                # §5.3 superclass 2 = car
 _CHUNK_CELLS = 2_000_000                     # frames x GT x predictions per matching step
 
 
-class EvalError(ValueError):
+class EvalError(EmiffCoreError):
     """Bad evaluator input: the message names the frame, field, expected and got."""
 
 

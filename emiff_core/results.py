@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from emiff_core.errors import EmiffCoreError
 from emiff_core.geometry.boxes import corners_mmdet3d
 
 CAR_LABEL = 2
@@ -34,7 +35,7 @@ MAX_FILE_BYTES = 64 * 1024 * 1024          # a frame of a few hundred boxes is a
 _ID = re.compile(r"^[0-9]{6}$")
 
 
-class ResultsError(ValueError):
+class ResultsError(EmiffCoreError):
     """A result file or folder that is not in the submission format (one line: file, field, expected, got)."""
 
 

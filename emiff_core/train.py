@@ -441,13 +441,12 @@ def _save(r: Run, step: int, epoch: int, b: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from emiff_core.checkpoint import CheckpointError
+    from emiff_core.errors import EmiffCoreError
     from emiff_core.data.errors import DatasetError
     for name, value in (("--epochs", args.epochs), ("--batch-size", args.batch_size), ("--repeat", args.repeat)):
         if value < 1:   # 0 epochs would exit 0 with nothing written; batch size 0 a DataLoader traceback
             print(f"emiff train: {name} {value}: expected an integer >= 1", file=sys.stderr)
             return 2
-    from emiff_core.data.pipeline import ImageError
     threads = torch.get_num_threads()
     try:
         try:    # bad flags, config overrides, data folder or checkpoint to resume: one line
@@ -457,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         try:    # a bad file met during the run; anything else is a bug and keeps its traceback
             return run(r, n_pairs, start)
-        except (DatasetError, CheckpointError, ImageError, OSError) as e:
+        except (EmiffCoreError, OSError) as e:       # DatasetError, ImageError, CheckpointError, ...
             print(f"emiff train: {e}", file=sys.stderr)
             return 1
     finally:

@@ -8,8 +8,10 @@ expected and what was found:
 """
 from __future__ import annotations
 
+from emiff_core.errors import EmiffCoreError
 
-class DatasetError(Exception):
+
+class DatasetError(EmiffCoreError):
     """A DAIR-V2X-C file is missing or malformed: `<path>: <field>: expected <what>, got <what>`."""
 
     def __init__(self, path: object, field: str, expected: str, got: str):

@@ -18,6 +18,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from emiff_core.data.types import PairSample
+from emiff_core.errors import EmiffCoreError
 from emiff_core.geometry.boxes import wrap_angle
 from emiff_core.model.config import ModelConfig
 from emiff_core.model.views import ViewBatch
@@ -32,7 +33,7 @@ FLIP_RATIO = 0.5
 MAX_REDRAWS = 1000  # filter_empty_gt: give up with an error rather than loop forever on an all-empty set
 
 
-class ImageError(ValueError):
+class ImageError(EmiffCoreError):
     """An image that cannot be decoded or has the wrong layout."""
 
 

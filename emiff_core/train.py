@@ -444,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
     from emiff_core.errors import EmiffCoreError
     from emiff_core.data.errors import DatasetError
     for name, value in (("--epochs", args.epochs), ("--batch-size", args.batch_size), ("--repeat", args.repeat)):
-        if value < 1:   # 0 epochs would exit 0 with nothing written; batch size 0 a DataLoader traceback
+        if value is not None and value < 1:   # 0 epochs: exit 0, nothing written; batch 0: a traceback (None: the preset decides)
             print(f"emiff train: {name} {value}: expected an integer >= 1", file=sys.stderr)
             return 2
     threads = torch.get_num_threads()

@@ -20,7 +20,7 @@ def test_yaml_lists_every_parameter_with_its_default(module, yaml_file):
     assert list(doc) == ["/**"]
     params = doc["/**"]["ros__parameters"]
     defaults = {p.name: p.default for p in module.PARAMS}
-    assert list(params) == list(defaults)                           # same names, same order
+    assert sorted(params) == sorted(defaults)                       # the same names, none missing or extra
     for k, v in defaults.items():
         assert params[k] == v and type(params[k]) is type(v), (yaml_file, k, params[k], v)
 

@@ -19,6 +19,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from msg_codec.topics import VEHICLE_IMAGE  # noqa: E402
 from replay.convert import convert  # noqa: E402
 
 EMIFF = str(Path(sys.executable).with_name("emiff"))
@@ -42,7 +43,7 @@ def _bench(label: str, root: Path, out: Path) -> None:
     t, c = time.monotonic(), _cpu_s()
     writer = convert(root, out, progress=False)
     wall, cpu = time.monotonic() - t, _cpu_s() - c
-    n = writer.counts["/vehicle/camera/image/compressed"]
+    n = writer.counts[VEHICLE_IMAGE]
     cdr = sum(writer.data_bytes.values())
     print(f"{label}: {n} pairs in {wall:.2f} s wall / {cpu:.2f} s CPU = {n / wall:.1f} pairs/s, "
           f"{cdr / wall / 1e6:.1f} MB/s of CDR; file {out.stat().st_size / 1e6:.1f} MB "

@@ -44,8 +44,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from msg_codec.diagnostics import diagnostic_values  # noqa: E402
+from msg_codec.diagnostics import INFRA_NODE, VEHICLE_NODE, read_frame_diagnostics  # noqa: E402
 from msg_codec.ros_env import ros_env  # noqa: E402
+from msg_codec.topics import (INFRA_CAM_POSE, INFRA_IMAGE, INFRA_INFO, VEHICLE_CAM_POSE, VEHICLE_IMAGE,  # noqa: E402
+                              VEHICLE_INFO, VEHICLE_POSE)
 from tests.nodes.harness import DETECTIONS, DIAGNOSTICS, INFRA_INPUTS, VEHICLE_INPUTS, Bus, start_node, stop, wait_ready  # noqa: E402
 
 
@@ -79,16 +81,16 @@ def pair_inputs(bus: Bus, k: int):
     from msg_codec.camera import camera_info_arrays, camera_info_r, join_camera, pose_to_T
     from replay.mcap_io import msg_class
     m = {r.topic: deserialize_message(r.data, msg_class(r.type_name)) for r in bus.pairs[k]}
-    cam = {side: (m[f"/{side}/camera/camera_info"], pose_to_T(m[f"/{side}/camera/pose"]))
-           for side in ("infrastructure", "vehicle")}
+    cam = {side: (m[info], pose_to_T(m[pose])) for side, info, pose in (("vehicle", VEHICLE_INFO, VEHICLE_CAM_POSE),
+                                                                          ("infrastructure", INFRA_INFO, INFRA_CAM_POSE))}
     T_cam = {side: join_camera(T, camera_info_r(info)) for side, (info, T) in cam.items()}   # as the nodes do
     K_i, _, w, h = camera_info_arrays(cam["infrastructure"][0])
-    inf = InfraInput(bytes(m["/infrastructure/camera/image/compressed"].data), K_i, (w, h), T_cam["infrastructure"],
+    inf = InfraInput(bytes(m[INFRA_IMAGE].data), K_i, (w, h), T_cam["infrastructure"],
                      bus.infra_stamp(k))
     K_v = camera_info_arrays(cam["vehicle"][0])[0]
-    stamp = next(r.log_time_ns for r in bus.pairs[k] if r.topic == "/vehicle/camera/image/compressed")
-    veh = VehicleInput(bytes(m["/vehicle/camera/image/compressed"].data), K_v, T_cam["vehicle"],
-                       pose_to_T(m["/vehicle/pose"]), stamp)
+    stamp = next(r.log_time_ns for r in bus.pairs[k] if r.topic == VEHICLE_IMAGE)
+    veh = VehicleInput(bytes(m[VEHICLE_IMAGE].data), K_v, T_cam["vehicle"],
+                       pose_to_T(m[VEHICLE_POSE]), stamp)
     return inf, veh
 
 
@@ -175,14 +177,14 @@ def run(a, work: Path) -> dict:
 
 def report(bus: Bus, e2e: list[float], m: int, plain: Plain) -> dict:
     got = bus.got[DIAGNOSTICS]
-    v_all = [d for d in (diagnostic_values(r.msg, "emiff_vehicle_node") for r in got) if d]
-    i_all = [d for d in (diagnostic_values(r.msg, "emiff_infra_node") for r in got) if d]
-    f = lambda ds, k: [float(d[k]) for d in ds]  # noqa: E731
+    v_all = [d for d in (read_frame_diagnostics(r.msg, VEHICLE_NODE) for r in got) if d is not None]
+    i_all = [d for d in (read_frame_diagnostics(r.msg, INFRA_NODE) for r in got) if d is not None]
+    f = lambda ds, k: [d.number(k) for d in ds]  # noqa: E731
 
-    def callback_ms(ds_all: list[dict], sl: slice) -> list[float]:
+    def callback_ms(ds_all: list, sl: slice) -> list[float]:
         """Per frame: its callback + the node's io callbacks since the previous frame (io_s is cumulative)."""
         io_s = f(ds_all, "io_s")
-        return [float(ds_all[k]["frame_ms"]) + 1e3 * (io_s[k] - io_s[k - 1]) for k in range(sl.start, sl.stop)]
+        return [ds_all[k].timings_ms["frame_ms"] + 1e3 * (io_s[k] - io_s[k - 1]) for k in range(sl.start, sl.stop)]
 
     for ph, name in enumerate(PHASES):
         sl = slice(ph * m + 1, (ph + 1) * m)       # the phase's frames less its first

@@ -84,7 +84,8 @@ def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) ->
     from emiff_cli.launch import Proc
     from emiff_core.device import cores_available
     from msg_codec.ros_env import ros_env
-    from replay.convert import GT_BOXES, TOPIC_TYPES
+    from msg_codec.topics import GT_BOXES
+    from replay.convert import TOPIC_TYPES
     py, env = sys.executable, ros_env()
     # both nodes share this host's cores: half each (1 on 2 cores), so their thread teams never oversubscribe
     # the cores (docs/realtime.md: 2 threads each were 2.4-6x slower than 1 each on a busy 2-core host).

@@ -31,12 +31,11 @@ import numpy as np
 from emiff_cli import link_net
 from emiff_cli.demo import DemoError, check_checkpoint, ensure_data
 from emiff_cli.launch import Launcher, Proc
-from replay.convert import (INFRA_CAM_POSE, INFRA_IMAGE, INFRA_INFO, VEHICLE_CAM_POSE, VEHICLE_IMAGE,
-                            VEHICLE_INFO, VEHICLE_POSE)
+from msg_codec.topics import (DETECTIONS, DIAGNOSTICS as VEHICLE_DIAG, FEATURE, INFRA_CAM_POSE,
+                              INFRA_DIAGNOSTICS as INFRA_DIAG, INFRA_IMAGE, INFRA_INFO, VEHICLE_CAM_POSE, VEHICLE_IMAGE,
+                              VEHICLE_INFO, VEHICLE_POSE)
 
 UDP_PROFILE = Path(__file__).resolve().parent.parent / "msg_codec" / "fastdds_udp.xml"
-FEATURE, DETECTIONS = "/infrastructure/emiff/feature", "/vehicle/emiff/detections"
-VEHICLE_DIAG, INFRA_DIAG = "/diagnostics", "/infrastructure/diagnostics"
 WIRES = ("fp32", "fp16", "int8-per-tensor", "int8-per-channel")
 FRAME_PERIOD_NS = 100_000_000   # DAIR-V2X-C: 10 Hz
 WINDOW_DRAIN_S = 1.0     # bytes per frame are counted from the first frame to the last frame + this

@@ -20,10 +20,9 @@ import sys
 import time
 from pathlib import Path
 
-from replay.convert import INFRA_CAM_POSE, INFRA_IMAGE, INFRA_INFO
+from msg_codec.topics import FEATURE, INFRA_CAM_POSE, INFRA_IMAGE, INFRA_INFO
 from replay.mcap_io import McapWriter, iter_raw, read_metadata, read_summary
 
-FEATURE = "/infrastructure/emiff/feature"
 FEATURE_TYPE = "sensor_msgs/msg/CompressedImage"
 
 
@@ -34,7 +33,8 @@ def close_gaps(src: Path, dst: Path, period_ns: int = 100_000_000, max_gap_ns: i
     pairs, their infrastructure-vehicle offsets and the 10 Hz spacing inside a scene are kept. The GT topic is
     left out (the link run scores against the dataset). Returns the span of the vehicle stamps in ns."""
     import json
-    from replay.convert import GT_BOXES, METADATA_PAIRS
+    from msg_codec.topics import GT_BOXES
+    from replay.convert import METADATA_PAIRS
     from replay.player import cdr_stamp_ns, restamp_cdr
     meta = read_metadata(src)
     rows = json.loads(meta[METADATA_PAIRS]["pairs"])

@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from replay.convert import METADATA_PAIRS
+from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE, INFRA_DIAGNOSTICS
 from replay.mcap_io import McapWriter, exact_cdr, iter_raw, msg_class, read_metadata, read_summary
 
-FEATURE = "/infrastructure/emiff/feature"
 # what the merged file keeps (the recorders' pose subscriptions only make their replays wait for them)
-KEPT = ["/vehicle/emiff/detections", "/diagnostics", FEATURE, "/infrastructure/diagnostics"]
+KEPT = [DETECTIONS, DIAGNOSTICS, FEATURE, INFRA_DIAGNOSTICS]
 
 
 def _pct(values) -> dict[str, float]:
@@ -113,25 +113,26 @@ def frame_numbers(mcap: Path, pairs, results_dir: Path) -> dict:
     """fused / vehicle-only, AP of the recorded detections (GT from the dataset), vehicle timings."""
     from emiff_cli.demo import summarize
     s, rec = summarize(mcap, pairs, results_dir)
-    vd = [fr.diag.values if fr.diag is not None else {} for fr in rec.frames]   # as published (strings)
+    vd = [fr.diag for fr in rec.frames if fr.diag is not None]
     reasons: dict[str, int] = {}
-    for d in vd:
-        reasons[d.get("reason", "?")] = reasons.get(d.get("reason", "?"), 0) + 1
+    for fr in rec.frames:
+        r = fr.diag.reason if fr.diag is not None else "?"
+        reasons[r] = reasons.get(r, 0) + 1
     return {"frames": s["frames"], "fused": s["fused"], "vehicle_only": s["vehicle_only"], "reasons": reasons,
             "ap_3d_0.5": s["ap_3d_0.5"], "ap_bev_0.5": s["ap_bev_0.5"],
             "vehicle_waited_ms": s["latency_ms"].get("vehicle.waited_ms", {}),
             "vehicle_frame_ms": s["latency_ms"].get("vehicle.frame_ms", {}),
-            "feature_age_ms": _pct([float(d["feature_age_ms"]) for d in vd if float(d.get("feature_age_ms", -1)) >= 0])}
+            "feature_age_ms": _pct([d.feature_age_ms for d in vd if d.feature_age_ms >= 0])}
 
 
 def infra_frame_ms(infra_mcap: Path) -> dict:
     from rclpy.serialization import deserialize_message
-    from msg_codec.diagnostics import diagnostic_values
+    from msg_codec.diagnostics import INFRA_NODE, read_frame_diagnostics
     vals = []
     if infra_mcap.is_file():
-        for m in iter_raw(infra_mcap, ["/infrastructure/diagnostics"]):
-            d = diagnostic_values(deserialize_message(m.data, msg_class(m.type_name)), "emiff_infra_node")
-            vals.append(float(d["frame_ms"]) if d and "frame_ms" in d else None)
+        for m in iter_raw(infra_mcap, [INFRA_DIAGNOSTICS]):
+            d = read_frame_diagnostics(deserialize_message(m.data, msg_class(m.type_name)), INFRA_NODE)
+            vals.append(d.timings_ms.get("frame_ms") if d is not None else None)
     return _pct(vals)
 
 

@@ -20,17 +20,19 @@ from sensor_msgs.msg import CameraInfo, CompressedImage
 from emiff_core.device import torch_threads
 from emiff_infra_node import core
 from msg_codec.camera import camera_info_arrays, camera_info_r, join_camera, pose_to_T, stamp_to_ns
-from msg_codec.diagnostics import Level, diagnostic_array
+from msg_codec.diagnostics import INFRA_NODE, InfraFrameStatus
 from msg_codec.errors import CodecError
+from msg_codec import topics
 from msg_codec.feature_frame import frame_to_msg
 from msg_codec.params import Param, ParamError, at_least, declare, watch
 from msg_codec.qos import DIAGNOSTICS, FEATURE, SENSOR_QOS
 from msg_codec.quantize import WireSetting
 from msg_codec.rate_log import RateLimitedLog
 
-NAME = "emiff_infra_node"
-TOPICS = {"image": "infrastructure/camera/image/compressed", "info": "infrastructure/camera/camera_info",
-          "pose": "infrastructure/camera/pose", "feature": "infrastructure/emiff/feature", "diagnostics": "/diagnostics"}
+NAME = INFRA_NODE
+TOPICS = {k: topics.relative(v) for k, v in {
+    "image": topics.INFRA_IMAGE, "info": topics.INFRA_INFO, "pose": topics.INFRA_CAM_POSE, "feature": topics.FEATURE,
+    "diagnostics": topics.DIAGNOSTICS}.items()}
 PARAMS = (
     Param("checkpoint", "", "checkpoint file; '' = the shipped lite checkpoint"),
     Param("preset", "", "'' = the checkpoint's; otherwise must equal it"),
@@ -136,11 +138,10 @@ class InfraNode(Node):
         self.pub.publish(frame_to_msg(data, stamp, self.frame_id, fmt))
         self.seq += 1
         self.model_s += out.model_ms / 1e3
-        values = {**out.timings_ms, "payload_bytes": out.payload_bytes, "frame_bytes": len(data),
-                  "signature_bytes": len(data) - len(out.frame), "frames_failed": self.frames_failed,
-                  "seq": self.seq - 1, "skipped": self.skipped, "frame_ms": 1e3 * (time.perf_counter() - t0),
-                  "busy_s": self.busy_s, "model_s": self.model_s, "io_s": self.io_s}
+        status = InfraFrameStatus(stamp, dict(out.timings_ms), out.payload_bytes, len(data), len(data) - len(out.frame),
+                                  self.frames_failed, self.seq - 1, self.skipped, 1e3 * (time.perf_counter() - t0),
+                                  self.busy_s, self.model_s, self.io_s)
         t_diag = time.perf_counter()
-        self.diag.publish(diagnostic_array(stamp, NAME, Level.OK, "feature sent", values, self.frame_id))
+        self.diag.publish(status.to_msg(self.frame_id))
         self.io_s += time.perf_counter() - t_diag   # this diagnostics message: in the next frame's io_s
         return True

@@ -34,22 +34,24 @@ from emiff_core.model_thread import ModelThread
 from emiff_vehicle_node import core
 from emiff_vehicle_node.assemble import FrameAssembler
 from emiff_vehicle_node.pairing import Pairing
+from msg_codec import topics
 from msg_codec.camera import camera_info_arrays, camera_info_r, join_camera, pose_to_T, stamp_to_ns
-from msg_codec.diagnostics import Level, diagnostic_array
+from msg_codec.diagnostics import VEHICLE_NODE, VehicleFrameStatus
 from msg_codec.feature_frame import msg_to_frame_bytes
 from msg_codec.markers import boxes_to_marker_array
 from msg_codec.params import Param, ParamError, above, at_least, declare, watch
 from msg_codec.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_QOS
 from msg_codec.rate_log import RateLimitedLog
 
-NAME = "emiff_vehicle_node"
+NAME = VEHICLE_NODE
 # Pairing deadline check (and the model thread's health). Always on; an idle tick costs microseconds.
 TIMER_S = 0.01
 INPUT_DEPTH = 100   # samples each camera / pose subscription holds (10 s of frames at 10 Hz)
 JOBS_MAX = 8   # frames queued for the model thread; beyond, a frame is dropped (counted): bounded memory and latency
-TOPICS = {"image": "vehicle/camera/image/compressed", "info": "vehicle/camera/camera_info",
-          "cam_pose": "vehicle/camera/pose", "pose": "vehicle/pose", "feature": "infrastructure/emiff/feature",
-          "detections": "vehicle/emiff/detections", "diagnostics": "/diagnostics"}
+TOPICS = {k: topics.relative(v) for k, v in {
+    "image": topics.VEHICLE_IMAGE, "info": topics.VEHICLE_INFO, "cam_pose": topics.VEHICLE_CAM_POSE,
+    "pose": topics.VEHICLE_POSE, "feature": topics.FEATURE, "detections": topics.DETECTIONS,
+    "diagnostics": topics.DIAGNOSTICS}.items()}
 PARAMS = (
     Param("checkpoint", "", "checkpoint file; '' = the shipped lite checkpoint"),
     Param("preset", "", "'' = the checkpoint's; otherwise must equal it"),
@@ -212,30 +214,28 @@ class VehicleNode(Node):
             T_world_cam = join_camera(f.T_world_camera, self.camera_r)   # exact affine camera: pose + CameraInfo r
             inp = core.VehicleInput(f.jpeg, f.K, T_world_cam, f.T_world_vehicle_lidar, f.stamp_ns)
             out = core.run_vehicle(self.cfg, loaded[1], inp, feature)
-            dets, values = out.detections, dict(out.timings_ms)
+            dets, timings = out.detections, dict(out.timings_ms)
             failed = None
         except Exception as e:  # noqa: BLE001 - bad input or a model crash: this frame fails, the node stays up
             failed = f"{type(e).__name__}: {e}"
             self.errors("frame", f"vehicle frame at stamp {f.stamp_ns} failed "
                                  f"({self.counts['frames_failed'] + 1} so far): {failed}")
-            dets, values, feature = Detections.empty(), {"error": failed}, None
+            dets, timings, feature = Detections.empty(), {}, None
         self.det_pub.publish(boxes_to_marker_array(dets.boxes, dets.scores, f.stamp_ns, self.frame_id, ns="car"))
         fused = feature is not None
         self.compute_s += time.perf_counter() - t0
         self.counts["frames_failed" if failed else "frames_fused" if fused else "frames_vehicle_only"] += 1
-        self.model_s += values.get("model_ms", 0.0) / 1e3
-        values.update(fused=int(fused), reason=job.reason, waited_ms=job.waited_ns / 1e6, boxes=len(dets),
-                      pose=f.pose_status, pose_gap_ms=f.pose_gap_ns / 1e6,
-                      feature_stamp_ns=feature.stamp_ns if fused else -1,
-                      feature_age_ms=(f.stamp_ns - feature.stamp_ns) / 1e6 if fused else -1.0,
-                      feature_payload_bytes=feature.payload_bytes if fused else 0,
-                      feature_frame_bytes=feature.frame_bytes if fused else 0,
-                      frames_dropped=(self.counts["frames_skipped"] + self.counts["frames_dropped_overload"]
-                                      + self.counts["frames_lost_dds"]), queue_jobs=self.worker.pending(),
-                      frame_ms=1e3 * (time.perf_counter() - t0), io_s=self.io_s, compute_s=self.compute_s,
-                      model_s=self.model_s, **self.counts)
+        self.model_s += timings.get("model_ms", 0.0) / 1e3
+        status = VehicleFrameStatus(
+            f.stamp_ns, timings, fused, job.reason, job.waited_ns / 1e6, len(dets), f.pose_status, f.pose_gap_ns / 1e6,
+            feature_stamp_ns=feature.stamp_ns if fused else -1,
+            feature_age_ms=(f.stamp_ns - feature.stamp_ns) / 1e6 if fused else -1.0,
+            feature_payload_bytes=feature.payload_bytes if fused else 0,
+            feature_frame_bytes=feature.frame_bytes if fused else 0,
+            frames_dropped=(self.counts["frames_skipped"] + self.counts["frames_dropped_overload"]
+                            + self.counts["frames_lost_dds"]), queue_jobs=self.worker.pending(),
+            frame_ms=1e3 * (time.perf_counter() - t0), io_s=self.io_s, compute_s=self.compute_s,
+            model_s=self.model_s, counts=dict(self.counts), error=failed or "")
         t_diag = time.perf_counter()
-        level, text = ((Level.ERROR, "error") if failed else (Level.OK, "fused") if fused
-                       else (Level.WARN, "vehicle-only"))
-        self.diag.publish(diagnostic_array(f.stamp_ns, NAME, level, text, values, self.frame_id))
+        self.diag.publish(status.to_msg(self.frame_id))
         self.io_s += time.perf_counter() - t_diag   # this diagnostics message: in the next frame's io_s

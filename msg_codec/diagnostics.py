@@ -2,7 +2,8 @@
 
 One DiagnosticArray with one DiagnosticStatus per call. Numbers become repr(float) / str(int) strings so a reader
 gets them back exactly; `diagnostic_values` is the inverse. The per-frame records the two nodes publish are read
-back typed with `read_frame_diagnostics` (the key/value strings stay the wire format of diagnostic_msgs).
+back typed with `read_frame_diagnostics` and written typed with `VehicleFrameStatus` / `InfraFrameStatus`
+(`.to_msg`): the key/value strings stay the wire format of diagnostic_msgs (the keys: docs/nodes.md).
 """
 from __future__ import annotations
 
@@ -52,6 +53,68 @@ VEHICLE_NODE, INFRA_NODE = "emiff_vehicle_node", "emiff_infra_node"
 
 
 @dataclass(frozen=True)
+class VehicleFrameStatus:
+    """What the vehicle node publishes for one frame. `error` set: the frame failed (ERROR, no timings);
+    `fused`: OK; otherwise WARN vehicle-only. Feature fields are -1 / 0 for a vehicle-only frame."""
+    stamp_ns: int
+    timings_ms: dict[str, float]     # decode_ms, prepare_ms, model_ms (empty when the frame failed)
+    fused: bool
+    reason: str
+    waited_ms: float
+    boxes: int
+    pose: str                        # "exact" or "interpolated"
+    pose_gap_ms: float
+    feature_stamp_ns: int
+    feature_age_ms: float
+    feature_payload_bytes: int
+    feature_frame_bytes: int
+    frames_dropped: int              # skipped + dropped for overload + lost in DDS
+    queue_jobs: int
+    frame_ms: float
+    io_s: float                      # cumulative, as are compute_s, model_s and the counters
+    compute_s: float
+    model_s: float
+    counts: dict[str, int]           # frames_fused, frames_vehicle_only, frames_failed, bad_features, ...
+    error: str = ""
+
+    def to_msg(self, hardware_id: str) -> DiagnosticArray:
+        level, text = ((Level.ERROR, "error") if self.error else (Level.OK, "fused") if self.fused
+                       else (Level.WARN, "vehicle-only"))
+        head = {"error": self.error} if self.error else dict(self.timings_ms)
+        values = {**head, "fused": int(self.fused), "reason": self.reason, "waited_ms": self.waited_ms,
+                  "boxes": self.boxes, "pose": self.pose, "pose_gap_ms": self.pose_gap_ms,
+                  "feature_stamp_ns": self.feature_stamp_ns, "feature_age_ms": self.feature_age_ms,
+                  "feature_payload_bytes": self.feature_payload_bytes, "feature_frame_bytes": self.feature_frame_bytes,
+                  "frames_dropped": self.frames_dropped, "queue_jobs": self.queue_jobs, "frame_ms": self.frame_ms,
+                  "io_s": self.io_s, "compute_s": self.compute_s, "model_s": self.model_s, **self.counts}
+        return diagnostic_array(self.stamp_ns, VEHICLE_NODE, level, text, values, hardware_id)
+
+
+@dataclass(frozen=True)
+class InfraFrameStatus:
+    """What the infrastructure node publishes for one feature it sent (always OK: a failed frame sends none)."""
+    stamp_ns: int
+    timings_ms: dict[str, float]     # decode_ms, prepare_ms, model_ms, encode_ms
+    payload_bytes: int
+    frame_bytes: int                 # the message's data, signature included
+    signature_bytes: int
+    frames_failed: int               # cumulative, as are skipped, busy_s, model_s, io_s
+    seq: int
+    skipped: int
+    frame_ms: float
+    busy_s: float
+    model_s: float
+    io_s: float
+
+    def to_msg(self, hardware_id: str) -> DiagnosticArray:
+        values = {**self.timings_ms, "payload_bytes": self.payload_bytes, "frame_bytes": self.frame_bytes,
+                  "signature_bytes": self.signature_bytes, "frames_failed": self.frames_failed, "seq": self.seq,
+                  "skipped": self.skipped, "frame_ms": self.frame_ms, "busy_s": self.busy_s,
+                  "model_s": self.model_s, "io_s": self.io_s}
+        return diagnostic_array(self.stamp_ns, INFRA_NODE, Level.OK, "feature sent", values, hardware_id)
+
+
+@dataclass(frozen=True)
 class FrameDiagnostics:
     """One node's /diagnostics status for one frame, typed. Vehicle node: `fused`, `reason`, the feature used
     (stamp, age, payload and frame bytes; -1 / 0 when vehicle-only), `boxes`. Infrastructure node: the feature
@@ -73,6 +136,10 @@ class FrameDiagnostics:
             raise InvalidValue(f"/diagnostics of {self.node} at stamp {self.stamp_ns}: {key}={v!r} is not "
                                f"{'an integer' if kind is int else 'a number'}") from None
 
+    def number(self, key: str) -> float:
+        """Any numeric value (a cumulative `*_s`, a `*_ms`); 0.0 if absent."""
+        return self._num(key, float, 0.0)
+
     def count(self, key: str) -> int:
         return self._num(key, int, 0)
 
@@ -83,6 +150,22 @@ class FrameDiagnostics:
     @property
     def reason(self) -> str:
         return self.values.get("reason", "")
+
+    @property
+    def error(self) -> str:
+        return self.values.get("error", "")
+
+    @property
+    def pose(self) -> str:
+        return self.values.get("pose", "")
+
+    @property
+    def waited_ms(self) -> float:
+        return self._num("waited_ms", float, 0.0)
+
+    @property
+    def pose_gap_ms(self) -> float:
+        return self._num("pose_gap_ms", float, 0.0)
 
     @property
     def boxes(self) -> int:
@@ -109,6 +192,15 @@ class FrameDiagnostics:
     def payload_bytes(self) -> int:
         """Infrastructure node: the payload of the feature it sent."""
         return self._num("payload_bytes", int, 0)
+
+    @property
+    def frame_bytes(self) -> int:
+        """Infrastructure node: the feature message's data (signature included)."""
+        return self._num("frame_bytes", int, 0)
+
+    @property
+    def signature_bytes(self) -> int:
+        return self._num("signature_bytes", int, 0)
 
     @property
     def timings_ms(self) -> dict[str, float]:

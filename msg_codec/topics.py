@@ -13,3 +13,9 @@ CLOCK = "/clock"
 FEATURE = "/infrastructure/emiff/feature"
 DETECTIONS = "/vehicle/emiff/detections"
 DIAGNOSTICS = "/diagnostics"
+INFRA_DIAGNOSTICS = "/infrastructure/diagnostics"   # `emiff link`: the infra node's /diagnostics, remapped on its host
+
+
+def relative(topic: str) -> str:
+    """The name a node uses: relative (it takes the node's namespace), except /diagnostics, which stays absolute."""
+    return topic if topic == DIAGNOSTICS else topic.lstrip("/")

@@ -28,8 +28,7 @@ from dataclasses import dataclass, field
 
 from rclpy.qos import ReliabilityPolicy
 
-from msg_codec.topics import CLOCK as CLOCK_TOPIC
-from replay.convert import VEHICLE_IMAGE, VEHICLE_POSE
+from msg_codec.topics import CLOCK as CLOCK_TOPIC, FEATURE as FEATURE_TOPIC, VEHICLE_IMAGE, VEHICLE_POSE, relative
 from replay.mcap_io import McapIOError, RawMessage, iter_raw, message_stamp_ns, msg_class, read_summary
 
 DEFAULT_LOCK_TYPE = "visualization_msgs/msg/MarkerArray"
@@ -242,7 +241,7 @@ class Player:
         if choice == "transient_local":
             return reliable(latched=True)
         # without a recorded QoS, the feature topic is offered as the infrastructure node offers it
-        fallback = FEATURE if topic.endswith("infrastructure/emiff/feature") else REPLAY_PUB
+        fallback = FEATURE if topic.endswith(relative(FEATURE_TOPIC)) else REPLAY_PUB
         try:
             return replay_qos(parse_offered_qos(offered_text or "", f"{self.path}: {topic} offered_qos_profiles"), fallback)
         except QosTextError as e:
@@ -263,7 +262,7 @@ class Player:
         """Until every publisher has a matched reader, and the lock-step reader a matched writer (or the
         timeout): nothing lost to discovery."""
         deadline = time.monotonic() + self.opts.wait_subscribers_s
-        pubs = list(self.pubs.items()) + ([("/clock", self.clock_pub)] if self.clock_pub else [])
+        pubs = list(self.pubs.items()) + ([(CLOCK_TOPIC, self.clock_pub)] if self.clock_pub else [])
 
         def lonely() -> list[str]:
             out = [f"{p.topic_name} ({p.get_subscription_count()}/{self.opts.min_readers.get(t, 1)} readers)"

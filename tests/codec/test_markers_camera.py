@@ -222,3 +222,37 @@ def test_frame_diagnostics_read_back_typed():
     bad = read_frame_diagnostics(cdr(diagnostic_array(STAMP, VEHICLE_NODE, 0, "", {"boxes": "many"})), VEHICLE_NODE)
     with pytest.raises(InvalidValue, match="boxes='many'"):
         bad.boxes
+
+
+def test_frame_status_writers_round_trip():
+    """What the nodes write (VehicleFrameStatus / InfraFrameStatus) reads back typed, same keys and values."""
+    from msg_codec.diagnostics import (INFRA_NODE, VEHICLE_NODE, InfraFrameStatus, VehicleFrameStatus,
+                                       read_frame_diagnostics)
+    counts = {"frames_fused": 2, "frames_vehicle_only": 1, "frames_failed": 0, "bad_features": 3}
+    fused = VehicleFrameStatus(STAMP, {"decode_ms": 1.5, "model_ms": 80.25}, True, "fused", 12.5, 4, "interpolated",
+                               10.0, STAMP - 40_000_000, 40.0, 3840, 4124, frames_dropped=5, queue_jobs=1,
+                               frame_ms=95.0, io_s=0.5, compute_s=2.0, model_s=1.5, counts=counts)
+    d = read_frame_diagnostics(cdr(fused.to_msg("vehicle_lidar")), VEHICLE_NODE)
+    assert (d.stamp_ns, d.level, d.message, d.fused, d.reason) == (STAMP, Level.OK, "fused", True, "fused")
+    assert (d.waited_ms, d.boxes, d.pose, d.pose_gap_ms, d.feature_stamp_ns, d.feature_age_ms) == (
+        12.5, 4, "interpolated", 10.0, STAMP - 40_000_000, 40.0)
+    assert (d.feature_payload_bytes, d.feature_frame_bytes, d.count("frames_dropped"), d.count("queue_jobs")) == (
+        3840, 4124, 5, 1)
+    assert {k: d.count(k) for k in counts} == counts and (d.number("io_s"), d.number("model_s")) == (0.5, 1.5)
+    assert d.timings_ms == {"decode_ms": 1.5, "model_ms": 80.25, "waited_ms": 12.5, "pose_gap_ms": 10.0,
+                            "feature_age_ms": 40.0, "frame_ms": 95.0} and d.error == ""
+    only = read_frame_diagnostics(cdr(VehicleFrameStatus(
+        STAMP, {}, False, "no feature", 300.0, 0, "exact", 0.0, -1, -1.0, 0, 0, 0, 0, 1.0, 0.0, 0.0, 0.0,
+        counts).to_msg("")), VEHICLE_NODE)
+    assert (only.level, only.message, only.fused, only.feature_stamp_ns) == (Level.WARN, "vehicle-only", False, -1)
+    failed = read_frame_diagnostics(cdr(VehicleFrameStatus(
+        STAMP, {}, False, "fused", 0.0, 0, "exact", 0.0, -1, -1.0, 0, 0, 0, 0, 1.0, 0.0, 0.0, 0.0, counts,
+        error="ImageError: not a JPEG").to_msg("")), VEHICLE_NODE)
+    assert (failed.level, failed.message, failed.error) == (Level.ERROR, "error", "ImageError: not a JPEG")
+    infra = InfraFrameStatus(STAMP, {"model_ms": 30.0, "encode_ms": 1.25}, 3840, 4200, 76, 1, 9, 2, 33.0, 4.0, 3.0, 0.5)
+    i = read_frame_diagnostics(cdr(infra.to_msg("infrastructure_camera")), INFRA_NODE)
+    assert (i.level, i.message, i.payload_bytes, i.frame_bytes, i.signature_bytes) == (
+        Level.OK, "feature sent", 3840, 4200, 76)
+    assert (i.count("frames_failed"), i.count("seq"), i.count("skipped"), i.number("busy_s")) == (1, 9, 2, 4.0)
+    assert i.timings_ms == {"model_ms": 30.0, "encode_ms": 1.25, "frame_ms": 33.0}
+    assert read_frame_diagnostics(cdr(infra.to_msg("")), VEHICLE_NODE) is None

@@ -147,9 +147,12 @@ class Bus:
         self.ctx.try_shutdown()
 
 
-def vehicle_diag(r: Received) -> dict[str, str]:
-    from msg_codec.diagnostics import diagnostic_values
-    return diagnostic_values(r.msg, "emiff_vehicle_node")
+def vehicle_diag(r: Received):
+    """The vehicle node's status in a received /diagnostics message, typed (FrameDiagnostics)."""
+    from msg_codec.diagnostics import VEHICLE_NODE, read_frame_diagnostics
+    d = read_frame_diagnostics(r.msg, VEHICLE_NODE)
+    assert d is not None, f"no {VEHICLE_NODE} status in {r.msg}"
+    return d
 
 
 def start_node(kind: str, env: dict[str, str], log: Path, params: dict, ros_args: tuple[str, ...] = ()) -> subprocess.Popen:

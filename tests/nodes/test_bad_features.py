@@ -74,7 +74,7 @@ def test_bad_feature_messages_cost_one_line_each(ros_domain, tiny_set, tmp_path)
             stamp = bus.publish_pair(k, sides=("vehicle",))
             dets = bus.wait_count(DETECTIONS, k + 1, timeout_s=120)
             diag = vehicle_diag(bus.wait_count(DIAGNOSTICS, k + 1, timeout_s=30, name="emiff_vehicle_node")[-1])
-            assert dets[-1].stamp_ns == stamp and diag["fused"] == "0", (what, diag)
+            assert dets[-1].stamp_ns == stamp and not diag.fused, (what, diag)
             boxes, scores, _ = marker_array_to_boxes(dets[-1].msg)
             assert_same_boxes(boxes, scores, only[k], f"{what}: vehicle-only")
         k = n_good                                           # the node is still fine: a good feature fuses
@@ -82,7 +82,7 @@ def test_bad_feature_messages_cost_one_line_each(ros_domain, tiny_set, tmp_path)
         bus.publish_pair(k, sides=("vehicle",))
         dets = bus.wait_count(DETECTIONS, k + 1, timeout_s=120)
         diag = vehicle_diag(bus.wait_count(DIAGNOSTICS, k + 1, timeout_s=30, name="emiff_vehicle_node")[-1])
-        assert diag["fused"] == "1" and int(diag["bad_features"]) == len(cases), diag
+        assert diag.fused and diag.count("bad_features") == len(cases), diag
         boxes, scores, _ = marker_array_to_boxes(dets[-1].msg)
         assert_same_boxes(boxes, scores, tiny_set.offline()[k], "good feature after the bad ones")
         assert vehicle.poll() is None

@@ -86,7 +86,7 @@ def test_best_effort_driver_drives_both_nodes_and_the_recording_replays_fused(ro
             bus.wait_count(DETECTIONS, n + 1, timeout_s=120)
         live = _fused_frames(bus, stamps)
         for k, s in enumerate(stamps, start=1):
-            assert live[s]["fused"] == "1" and int(live[s]["feature_stamp_ns"]) == bus.infra_stamp(k), live[s]
+            assert live[s].fused and live[s].feature_stamp_ns == bus.infra_stamp(k), live[s]
         time.sleep(1.0)                                           # the recorder writes what it received
         rec.send_signal(signal.SIGINT)
         assert rec.wait(timeout=60) == 0, rec.stderr.read()
@@ -124,7 +124,7 @@ def test_best_effort_driver_drives_both_nodes_and_the_recording_replays_fused(ro
         # every replayed frame (pair 0 may have been recorded more than once: the warm-up)
         assert bus.wait_for(lambda: set(stamps) <= set(replayed_now()), 120), sorted(replayed_now())
         replayed = replayed_now()
-        assert all(d["fused"] == "1" for d in replayed.values()), replayed
+        assert all(d.fused for d in replayed.values()), replayed
     finally:
         codes = [stop(p) for p in (infra, vehicle, vehicle2) if p is not None]
         if rec.poll() is None:
@@ -161,8 +161,8 @@ def test_100hz_offset_poses_give_the_same_boxes_as_equal_stamps(ros_domain, tiny
         codes = {name: stop(proc) for name, proc in nodes.items()}
         bus.close()
     assert codes == {"infra": 0, "vehicle": 0}
-    assert [d["pose"] for d in diags] == ["interpolated"] * n + ["exact"] * n
-    assert all(float(d["pose_gap_ms"]) == 10.0 for d in diags[:n]) and all(d["fused"] == "1" for d in diags)
+    assert [d.pose for d in diags] == ["interpolated"] * n + ["exact"] * n
+    assert all(d.pose_gap_ms == 10.0 for d in diags[:n]) and all(d.fused for d in diags)
     assert sum(len(marker_array_to_boxes(d.msg)[0]) for d in dets[n:]) > 0
     for k in range(n):
         (b1, s1, t1), (b0, s0, t0) = marker_array_to_boxes(dets[k].msg), marker_array_to_boxes(dets[n + k].msg)
@@ -207,7 +207,7 @@ def test_namespaced_pair_with_the_shipped_yaml_and_runtime_parameters(ros_domain
                                "--lock-step", "/rsu7/vehicle/emiff/detections")
         assert "vehicle_frames=3" in out
         diags = [vehicle_diag(r) for r in bus.wait_count(DIAGNOSTICS, 3, 60, "emiff_vehicle_node")]
-        assert all(d["fused"] == "1" for d in diags), diags
+        assert all(d.fused for d in diags), diags
         printed, _ = echo.communicate(timeout=60)
         assert "hardware_id" in printed and "  frame_ms: " in printed and "  model_ms: " in printed, printed
         # runtime changes: applied where safe, refused with the reason otherwise

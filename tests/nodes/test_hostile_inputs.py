@@ -12,6 +12,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CompressedImage
 from geometry_msgs.msg import PoseStamped
 
+from msg_codec.diagnostics import Level
 from msg_codec.feature_frame import frame_to_msg
 from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, FEATURE, INFRA_INPUTS, VEHICLE_INPUTS, Bus, start_node,
                                  stop, vehicle_diag, wait_ready)
@@ -83,12 +84,12 @@ def test_vehicle_node_reports_failed_frames_as_errors(ros_domain, tiny_set, tmp_
         rc = stop(vehicle)
         bus.close()
     assert rc == 0
-    levels = [r.msg.status[0].level for r in diags[:3]]
-    assert levels == [b"\x02", b"\x01", b"\x01"], levels           # ERROR, then vehicle-only WARNs
+    levels = [vehicle_diag(r).level for r in diags[:3]]
+    assert levels == [Level.ERROR, Level.WARN, Level.WARN], levels           # ERROR, then vehicle-only WARNs
     last = vehicle_diag(diags[2])
     # the 1e308 pose is refused as an input (one line); frame 1 then takes its pose from the buffer's neighbours
-    assert last["frames_failed"] == "1" and last["bad_inputs"] == "1" and last["frames_vehicle_only"] == "2", last
-    assert "ImageError" in vehicle_diag(diags[0])["error"]
+    assert (last.count("frames_failed"), last.count("bad_inputs"), last.count("frames_vehicle_only")) == (1, 1, 2), last
+    assert "ImageError" in vehicle_diag(diags[0]).error
     assert len(dets[0].msg.markers) == 1                            # the DELETEALL marker only: no boxes
     assert any("pose position" in l and "[ERROR]" in l for l in log.read_text().splitlines())
     assert "Traceback" not in log.read_text()
@@ -115,7 +116,7 @@ def test_a_flood_of_garbage_features_costs_few_lines(ros_domain, tiny_set, tmp_p
         bus.close()
     assert rc == 0
     lines = [l for l in log.read_text().splitlines() if "bad feature message" in l]
-    got = int(diag["bad_features"])
+    got = diag.count("bad_features")
     assert got > 40, diag            # the node saw the flood (a keep-last reader may drop some)
     assert len(lines) <= 10 + elapsed_s + 1, (len(lines), elapsed_s)    # burst 10, then one per second
     assert any("suppressed" in l for l in lines), lines

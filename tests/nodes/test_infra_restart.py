@@ -37,23 +37,23 @@ def test_infra_killed_then_restarted(ros_domain, tiny_set, tmp_path):
         for k in (0, 1):                                     # scene 0: fused with the pair's own feature
             d = frame(bus, k, n)
             n += 1
-            assert d["fused"] == "1" and int(d["feature_stamp_ns"]) == bus.infra_stamp(k), d
+            assert d.fused and d.feature_stamp_ns == bus.infra_stamp(k), d
         infra.send_signal(signal.SIGKILL)                    # a crash, not a clean stop
         infra.wait(timeout=30)
         for k in (FRAMES_PER_SCENE, FRAMES_PER_SCENE + 1):   # scene 1 (no old feature within max_age)
             d = frame(bus, k, n)
             n += 1
-            assert d["fused"] == "0" and d["reason"] == "no feature within max_age after wait", d
-            assert float(d["waited_ms"]) >= WAIT_MS          # it gave the feature its wait_ms, then went on
-            assert int(d["feature_payload_bytes"]) == 0
+            assert not d.fused and d.reason == "no feature within max_age after wait", d
+            assert d.waited_ms >= WAIT_MS          # it gave the feature its wait_ms, then went on
+            assert d.feature_payload_bytes == 0
         infra = start_node("infra", ros_domain, tmp_path / "infra2.log", {"checkpoint": ck})
         wait_ready(infra, tmp_path / "infra2.log")
         bus.until_feature(2)                                 # scene 0: a minute away from scene 1
         d = frame(bus, FRAMES_PER_SCENE + 2, n)
         seen = [(r.stamp_ns, r.recv_ns) for r in bus.got[FEATURE]]      # for the failure message
         dets = [(r.stamp_ns, r.recv_ns) for r in bus.got[DETECTIONS]]
-        assert d["fused"] == "1" and int(d["feature_stamp_ns"]) == bus.infra_stamp(FRAMES_PER_SCENE + 2), (d, seen, dets)
-        assert int(d["frames_fused"]) == 3 and int(d["frames_vehicle_only"]) == 2
+        assert d.fused and d.feature_stamp_ns == bus.infra_stamp(FRAMES_PER_SCENE + 2), (d, seen, dets)
+        assert d.count("frames_fused") == 3 and d.count("frames_vehicle_only") == 2
         assert vehicle.poll() is None
     finally:
         codes = [stop(p) for p in (infra, vehicle)]

@@ -30,8 +30,8 @@ def test_vehicle_node_started_after_the_feature_still_fuses(ros_domain, tiny_set
         diag = bus.wait_count(DIAGNOSTICS, 1, timeout_s=120, name="emiff_vehicle_node")[-1]
         d = vehicle_diag(diag)
         assert diag.stamp_ns == stamp
-        assert d["fused"] == "1" and int(d["feature_stamp_ns"]) == bus.infra_stamp(0), d
-        assert float(d["waited_ms"]) < WAIT_MS, d
+        assert d.fused and d.feature_stamp_ns == bus.infra_stamp(0), d
+        assert d.waited_ms < WAIT_MS, d
         assert len(bus.got[FEATURE]) == 1                        # one frame in, one feature: nothing re-sent live
     finally:
         codes = [stop(p) for p in (infra, vehicle) if p is not None]

@@ -54,6 +54,6 @@ def test_lockstep_online_equals_offline(ros_domain, tiny_set, tmp_path):
     by_stamp = {r.stamp_ns: vehicle_diag(r) for r in diags}
     for k, p in enumerate(tiny_set.pairs):
         v = by_stamp[want_stamps[k]]
-        assert v["fused"] == "1" and v["reason"] == "fused", v
-        assert int(v["feature_stamp_ns"]) == p.infra_stamp_us * 1000   # the pair's own feature
-        assert int(v["boxes"]) == len(offline[k])
+        assert v.fused and v.reason == "fused", v
+        assert v.feature_stamp_ns == p.infra_stamp_us * 1000   # the pair's own feature
+        assert v.boxes == len(offline[k])

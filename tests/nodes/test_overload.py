@@ -45,14 +45,14 @@ def test_every_frame_of_a_burst_is_answered_or_counted(ros_domain, tiny_set, tmp
         publish_at(bus, msgs, base + 10 * 10**9)              # one more frame reports the totals
         bus.wait_count(DETECTIONS, answered + 1, timeout_s=120)
         diag = vehicle_diag(bus.wait_count(DIAGNOSTICS, answered + 1, timeout_s=60, name="emiff_vehicle_node")[-1])
-        depths = [int(vehicle_diag(r)["queue_jobs"]) for r in bus.got[DIAGNOSTICS]
+        depths = [vehicle_diag(r).count("queue_jobs") for r in bus.got[DIAGNOSTICS]
                   if any(s.name == "emiff_vehicle_node" for s in r.msg.status)]
         assert vehicle.poll() is None
     finally:
         rc = stop(vehicle)
         bus.close()
     assert rc == 0
-    dropped = int(diag["frames_dropped"])
+    dropped = diag.count("frames_dropped")
     assert answered + dropped == N, (answered, dropped, diag)
-    assert dropped == int(diag["frames_skipped"]) + int(diag["frames_dropped_overload"]) + int(diag["frames_lost_dds"])
+    assert dropped == diag.count("frames_skipped") + diag.count("frames_dropped_overload") + diag.count("frames_lost_dds")
     assert max(depths) <= 8, depths

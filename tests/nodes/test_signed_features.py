@@ -85,14 +85,14 @@ def test_signed_features_end_to_end(ros_domain, tiny_set, tmp_path):
         bus.close()
     assert rc_v == 0 and rc_i == 0
     assert first.format == FMT + ";ed25519"
-    fused = [vehicle_diag(d)["fused"] for d in diags[:6]]
-    assert fused == ["1", "0", "0", "0", "0", "1"], fused
-    from msg_codec.diagnostics import diagnostic_values
-    idiag = diagnostic_values(infra_diag[0].msg, "emiff_infra_node")
-    assert int(idiag["signature_bytes"]) == TRAILER_SIZE == 76
-    assert int(idiag["frame_bytes"]) == len(first.data)                 # the figures count the signature
-    assert int(vehicle_diag(diags[0])["feature_frame_bytes"]) == len(first.data)
-    assert int(vehicle_diag(diags[5])["bad_features"]) == 4
+    fused = [vehicle_diag(d).fused for d in diags[:6]]
+    assert fused == [True, False, False, False, False, True], fused
+    from msg_codec.diagnostics import INFRA_NODE, read_frame_diagnostics
+    idiag = read_frame_diagnostics(infra_diag[0].msg, INFRA_NODE)
+    assert idiag.signature_bytes == TRAILER_SIZE == 76
+    assert idiag.frame_bytes == len(first.data)                 # the figures count the signature
+    assert vehicle_diag(diags[0]).feature_frame_bytes == len(first.data)
+    assert vehicle_diag(diags[5]).count("bad_features") == 4
     lines = [l for l in vlog.read_text().splitlines() if "bad feature message" in l]
     assert len(lines) == 4, "\n".join(lines)
     for (_, _, error), line in zip(cases, lines):

@@ -45,7 +45,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from msg_codec.diagnostics import INFRA_NODE, VEHICLE_NODE, read_frame_diagnostics  # noqa: E402
-from msg_codec.ros_env import ros_env  # noqa: E402
+from ros_runtime.ros_env import ros_env  # noqa: E402
 from msg_codec.topics import (INFRA_CAM_POSE, INFRA_IMAGE, INFRA_INFO, VEHICLE_CAM_POSE, VEHICLE_IMAGE,  # noqa: E402
                               VEHICLE_INFO, VEHICLE_POSE)
 from tests.nodes.harness import DETECTIONS, DIAGNOSTICS, INFRA_INPUTS, VEHICLE_INPUTS, Bus, start_node, stop, wait_ready  # noqa: E402

@@ -25,7 +25,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from msg_codec.ros_env import ros_env  # noqa: E402
+from ros_runtime.ros_env import ros_env  # noqa: E402
 from replay.convert import convert  # noqa: E402
 from replay.mcap_io import read_summary  # noqa: E402
 

@@ -83,7 +83,7 @@ def check_checkpoint(checkpoint: str, preset: str):
 def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) -> list:
     from emiff_cli.launch import Proc
     from emiff_core.device import cores_available
-    from msg_codec.ros_env import ros_env
+    from ros_runtime.ros_env import ros_env
     from msg_codec.topics import GT_BOXES
     from replay.convert import TOPIC_TYPES
     py, env = sys.executable, ros_env()
@@ -199,7 +199,7 @@ def run(a) -> dict:
     from emiff_cli.launch import Launcher, exit_status
     from emiff_core.data import load_pairs
     from replay.convert import convert
-    from msg_codec.shm_clean import clean_dead_segments
+    from ros_runtime.shm_clean import clean_dead_segments
     n_files, n_bytes = clean_dead_segments()   # what processes killed earlier left in /dev/shm
     if n_files:
         print(f"emiff demo: removed {n_files} shared-memory files of dead processes ({n_bytes / 1e6:.0f} MB)",

@@ -9,7 +9,7 @@ Two network namespaces (emiff_cli/link_net.py) joined by a veth pair with a tbf 
                        detections and the vehicle node's diagnostics, and the packet capture (link_wire.py).
 Two replays, one per side, start at the same wall-clock instant with wall-clock stamps (`--start-at`,
 `--shift-stamps`), at the recording's real rate (10 Hz), not lock-step. Every process uses the Fast DDS
-UDP-only profile msg_codec/fastdds_udp.xml (no shared memory, so nothing bypasses the link; discovery by
+UDP-only profile ros_runtime/fastdds_udp.xml (no shared memory, so nothing bypasses the link; discovery by
 multicast on the veth). The only user data that crosses is /infrastructure/emiff/feature (the infra node's
 diagnostics go to /infrastructure/diagnostics on its own host); the vehicle needs nothing else from the
 infrastructure (its camera K and pose travel inside the feature frame). GT for scoring comes from the
@@ -35,7 +35,7 @@ from msg_codec.topics import (DETECTIONS, DIAGNOSTICS as VEHICLE_DIAG, FEATURE, 
                               INFRA_DIAGNOSTICS as INFRA_DIAG, INFRA_IMAGE, INFRA_INFO, VEHICLE_CAM_POSE, VEHICLE_IMAGE,
                               VEHICLE_INFO, VEHICLE_POSE)
 
-UDP_PROFILE = Path(__file__).resolve().parent.parent / "msg_codec" / "fastdds_udp.xml"
+UDP_PROFILE = Path(__file__).resolve().parent.parent / "ros_runtime" / "fastdds_udp.xml"
 WIRES = ("fp32", "fp16", "int8-per-tensor", "int8-per-channel")
 FRAME_PERIOD_NS = 100_000_000   # DAIR-V2X-C: 10 Hz
 WINDOW_DRAIN_S = 1.0     # bytes per frame are counted from the first frame to the last frame + this
@@ -59,7 +59,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--infra-ms", type=float, default=50.0,
                    help="precomputed: each feature leaves this long after its image stamp (default 50)")
     p.add_argument("--feature-depth", type=int, default=0,
-                   help="precomputed: the feature writer's history depth (default 0: the node's, msg_codec/qos.py)")
+                   help="precomputed: the feature writer's history depth (default 0: the node's, ros_runtime/qos.py)")
     p.add_argument("--feature-lifespan-ms", type=float, default=0.0,
                    help="precomputed: the feature writer's lifespan QoS (default 0: none, as the node)")
     p.add_argument("--max-age-ms", type=float, default=None, help="vehicle node max_age_ms (default: the node's)")
@@ -82,7 +82,7 @@ def parse_wire(text: str) -> tuple[str, bool]:
 
 def child_env(a, logs: Path) -> dict[str, str]:
     """ROS settings of every process on both hosts: the UDP profile, discovery on the subnet (the link)."""
-    from msg_codec.ros_env import ros_env
+    from ros_runtime.ros_env import ros_env
     base = dict(os.environ, FASTRTPS_DEFAULT_PROFILES_FILE=str(UDP_PROFILE), ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET")
     base.pop("ROS_STATIC_PEERS", None)
     return ros_env(a.domain, logs / "ros", base=base)

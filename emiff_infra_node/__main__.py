@@ -6,7 +6,7 @@ import sys
 
 def main(args: list[str] | None = None) -> int:
     """Init (after the SHM profile), spin one thread, tear down; SIGINT/SIGTERM -> 0, a bad parameter -> 2."""
-    from msg_codec.ros_env import run_node
+    from ros_runtime.ros_env import run_node
 
     def make_node():
         from emiff_infra_node.node import InfraNode  # the ROS node class, imported after rclpy.init

@@ -24,10 +24,10 @@ from msg_codec.diagnostics import INFRA_NODE, InfraFrameStatus
 from msg_codec.errors import CodecError
 from msg_codec import topics
 from msg_codec.feature_frame import frame_to_msg
-from msg_codec.params import Param, ParamError, at_least, declare, watch
-from msg_codec.qos import DIAGNOSTICS, FEATURE, SENSOR_QOS
+from ros_runtime.params import Param, ParamError, at_least, declare, watch
+from ros_runtime.qos import DIAGNOSTICS, FEATURE, SENSOR_QOS
 from msg_codec.quantize import WireSetting
-from msg_codec.rate_log import RateLimitedLog
+from ros_runtime.rate_log import RateLimitedLog
 
 NAME = INFRA_NODE
 TOPICS = {k: topics.relative(v) for k, v in {

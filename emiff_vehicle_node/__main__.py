@@ -8,7 +8,7 @@ def main(args: list[str] | None = None) -> int:
     """Init (after the SHM profile), spin, tear down; SIGINT/SIGTERM -> 0, a bad parameter -> 2.
 
     One executor thread for the ROS side; the model has its own thread (node.py, emiff_core/model_thread.py)."""
-    from msg_codec.ros_env import run_node
+    from ros_runtime.ros_env import run_node
 
     def make_node():
         from emiff_vehicle_node.node import VehicleNode  # the ROS node class, imported after rclpy.init

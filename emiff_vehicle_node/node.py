@@ -14,7 +14,7 @@ insane pose, a model exception) still gets its detections message (no boxes) wit
 one is dropped and counted (frames_dropped, docs/reliability.md).
 
 Topic names are relative (docs/nodes.md): `-r __ns:=/car3` moves them all, `-r name:=other` remaps one.
-Parameters: the PARAMS table (msg_codec/params.py checks them; runtime changes where marked).
+Parameters: the PARAMS table (ros_runtime/params.py checks them; runtime changes where marked).
 """
 from __future__ import annotations
 
@@ -39,9 +39,9 @@ from msg_codec.camera import camera_info_arrays, camera_info_r, join_camera, pos
 from msg_codec.diagnostics import VEHICLE_NODE, VehicleFrameStatus
 from msg_codec.feature_frame import msg_to_frame_bytes
 from msg_codec.markers import boxes_to_marker_array
-from msg_codec.params import Param, ParamError, above, at_least, declare, watch
-from msg_codec.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_QOS
-from msg_codec.rate_log import RateLimitedLog
+from ros_runtime.params import Param, ParamError, above, at_least, declare, watch
+from ros_runtime.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_QOS
+from ros_runtime.rate_log import RateLimitedLog
 
 NAME = VEHICLE_NODE
 # Pairing deadline check (and the model thread's health). Always on; an idle tick costs microseconds.

@@ -8,10 +8,9 @@
   diagnostics    diagnostic_msgs/DiagnosticArray for the nodes
   schema         ros2msg schema text for MCAP channels
   topics         the project's default topic names
-  qos            the project's QoS profiles and rosbag2's offered_qos_profiles text
+  signing        Ed25519 trailer on feature frames
   pose_buffer    bounded stamp-ordered poses, lookup with interpolation
   tf             tf2_msgs/TFMessage CDR for recordings (tf2_msgs is not on PyPI)
-  params         node parameter tables: declare, check, runtime changes
   errors         CodecError and its subclasses
 
 Import from the modules (`from msg_codec.feature_frame import decode_frame`); decoding a frame needs numpy and

@@ -82,7 +82,7 @@ def pair_messages(pair) -> list[tuple[str, int, object]]:
 
 def register_tf(writer):
     """/tf and /tf_static channels (with the QoS tf2 offers them with) and the pose -> TF tracker."""
-    from msg_codec.qos import TF, TF_STATIC, offered_qos_text
+    from ros_runtime.qos import TF, TF_STATIC, offered_qos_text
     from msg_codec.tf import TF_STATIC_TOPIC, TF_TOPIC, TfFromPoses
     writer.channel(TF_STATIC_TOPIC, TF_TYPE, offered_qos_text([TF_STATIC]))
     writer.channel(TF_TOPIC, TF_TYPE, offered_qos_text([TF]))

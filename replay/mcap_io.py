@@ -109,7 +109,7 @@ class McapWriter:
 
     def channel(self, topic: str, type_name: str, offered_qos: str | None = None) -> int:
         """Channel id of `topic`, registering its schema (once per type) and the channel on first use, with
-        the publishers' QoS as rosbag2 stores it (channel metadata `offered_qos_profiles`, msg_codec/qos.py
+        the publishers' QoS as rosbag2 stores it (channel metadata `offered_qos_profiles`, ros_runtime/qos.py
         text; default: what `emiff replay` offers)."""
         known = self._channels.get(topic)
         if known is not None:
@@ -121,7 +121,7 @@ class McapWriter:
             self._schemas[type_name] = self._writer.register_schema(
                 name=type_name, encoding="ros2msg", data=text.encode("utf-8"))
         if offered_qos is None:
-            from msg_codec.qos import REPLAY_PUB, offered_qos_text
+            from ros_runtime.qos import REPLAY_PUB, offered_qos_text
             offered_qos = offered_qos_text([REPLAY_PUB])
         cid = self._writer.register_channel(topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name],
                                             metadata={"offered_qos_profiles": offered_qos})

@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, McapIOError) as e:
         print(f"emiff replay: {e}", file=sys.stderr)
         return 2
-    from msg_codec.ros_env import init_tool
+    from ros_runtime.ros_env import init_tool
     stop = init_tool()  # SIGINT/SIGTERM set `stop`: exit 0
     import rclpy
     from rclpy.executors import SingleThreadedExecutor

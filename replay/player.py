@@ -139,7 +139,7 @@ class _LockStep:
     """Waits for the response (on `topic`) that carries a given stamp."""
 
     def __init__(self, node, topic: str, type_name: str):
-        from msg_codec.qos import DETECTIONS
+        from ros_runtime.qos import DETECTIONS
         self._cond = threading.Condition()
         self._stamps: deque[int | None] = deque()
         self.sub = node.create_subscription(msg_class(type_name), topic, self._on_msg, DETECTIONS)
@@ -178,7 +178,7 @@ class Player:
     def __init__(self, node, path: str, opts: PlayOptions, stop: threading.Event):
         from replay.convert import METADATA_PAIRS
         from replay.mcap_io import read_metadata
-        from msg_codec.qos import CLOCK
+        from ros_runtime.qos import CLOCK
         self.node, self.path, self.opts, self.stop = node, path, opts, stop
         self.summary = read_summary(path)   # a full checked pass: a corrupt file fails before anything is published
         if self.summary.note:
@@ -231,7 +231,7 @@ class Player:
 
     def _qos_of(self, topic: str, offered_text: str | None):
         """--qos for this topic (or for all), else the recorded offered QoS, else RELIABLE."""
-        from msg_codec.qos import (FEATURE, REPLAY_PUB, QosTextError, best_effort, parse_offered_qos, reliable,
+        from ros_runtime.qos import (FEATURE, REPLAY_PUB, QosTextError, best_effort, parse_offered_qos, reliable,
                                    replay_qos)
         choice = self.opts.qos.get(topic, self.opts.qos.get("", "recorded"))
         if choice == "reliable":

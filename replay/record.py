@@ -2,7 +2,7 @@
 
 Types come from the ROS graph (the recorder waits until each topic has a publisher), schema text from
 msg_codec.schema. Subscriptions are raw (exact wire bytes), with the publishers' reliability and
-durability (msg_codec/qos.py), and each channel stores the publishers' offered QoS as rosbag2 does
+durability (ros_runtime/qos.py), and each channel stores the publishers' offered QoS as rosbag2 does
 (channel metadata `offered_qos_profiles`), so `emiff replay` (and `ros2 bag play`) offer it again.
 log_time = the message's stamp (header.stamp, or the first marker's for a MarkerArray, read from a
 deserialised copy) else the receive time; publish_time = receive time.
@@ -64,7 +64,7 @@ class Recorder:
 
     def __init__(self, node, writer: McapWriter, topics: list[str], discover_timeout_s: float = 10.0,
                  depth: int = 100, stop: threading.Event | None = None):
-        from msg_codec.qos import matching_subscription_qos, offered_qos_text
+        from ros_runtime.qos import matching_subscription_qos, offered_qos_text
         from msg_codec.tf import TF_TOPIC, TfFromPoses
         self.writer = writer
         self.counts: Counter[str] = Counter()
@@ -178,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     except OutputPathError as e:
         print(f"emiff record: {e}", file=sys.stderr)
         return 2
-    from msg_codec.ros_env import init_tool
+    from ros_runtime.ros_env import init_tool
     stop = init_tool()  # SIGINT/SIGTERM set `stop`: finalise the file, exit 0
     import rclpy
     args_meta = {"topics": " ".join(a.topics), "duration": str(a.duration or ""), "count": str(a.count or ""),

@@ -35,7 +35,7 @@ class _Tool:
     LIVE_ONLY = False
 
     def __init__(self, node, topic: str, count: int | None, duration_s: float | None, discover_s: float, raw: bool):
-        from msg_codec.qos import matching_subscription_qos
+        from ros_runtime.qos import matching_subscription_qos
         from replay.record import discover_types
         self.node, self.topic, self.count, self.duration_s = node, topic, count, duration_s
         self.type_name = discover_types(node, [topic], discover_s)[topic]
@@ -248,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         if v is not None and v <= 0:
             print(f"emiff topic {a.cmd}: --{name} {v}: expected a positive number", file=sys.stderr)
             return 2
-    from msg_codec.ros_env import init_tool
+    from ros_runtime.ros_env import init_tool
     stop = init_tool()
     import rclpy
 

@@ -13,7 +13,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from msg_codec.ros_env import ros_env  # noqa: E402
+from ros_runtime.ros_env import ros_env  # noqa: E402
 
 # One random offset per pytest run, then consecutive ids per test: two suites running at once on one
 # machine are unlikely to share a domain, and one suite never reuses an id.

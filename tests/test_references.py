@@ -15,7 +15,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 TEXT_SUFFIXES = {".py", ".md", ".yaml", ".yml", ".toml", ".xml", ".txt", ".cfg", ".ini", ".sh", ""}
 SKIP_DIRS = {".git", ".venv", "__pycache__", ".pytest_cache", "build", "dist", "node_modules"}
-TOP_DIRS = ("docs", "emiff_core", "emiff_cli", "emiff_infra_node", "emiff_vehicle_node", "msg_codec", "replay",
+TOP_DIRS = ("docs", "emiff_core", "emiff_cli", "emiff_infra_node", "emiff_vehicle_node", "msg_codec", "ros_runtime", "replay",
             "tests", "bench", "config")
 
 # Built from pieces so that this file does not match itself.

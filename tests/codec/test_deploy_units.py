@@ -8,8 +8,8 @@ from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
 from emiff_core.geometry.transforms import make_T
 from emiff_vehicle_node.assemble import FrameAssembler
-from msg_codec import qos
-from msg_codec.params import Param, ParamError, at_least, coerce
+from ros_runtime import qos
+from ros_runtime.params import Param, ParamError, at_least, coerce
 from msg_codec.pose_buffer import PoseBuffer, interpolate
 from replay.synthetic.scene import euler
 

@@ -54,7 +54,7 @@ class Bus:
         from visualization_msgs.msg import MarkerArray
         from replay.convert import TOPIC_TYPES
         from replay.mcap_io import msg_class
-        from msg_codec.qos import DETECTIONS as DET_QOS, DIAGNOSTICS as DIAG_QOS, FEATURE as FEAT_QOS, REPLAY_PUB
+        from ros_runtime.qos import DETECTIONS as DET_QOS, DIAGNOSTICS as DIAG_QOS, FEATURE as FEAT_QOS, REPLAY_PUB
         for key in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE"):
             os.environ[key] = env[key]  # read by rcl / Fast DDS when the participant is made
         self.ctx = rclpy.Context()

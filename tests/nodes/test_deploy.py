@@ -16,7 +16,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from msg_codec.markers import marker_array_to_boxes
-from msg_codec.qos import SENSOR_DATA, parse_offered_qos
+from ros_runtime.qos import SENSOR_DATA, parse_offered_qos
 from replay.convert import GT_BOXES, TOPIC_TYPES, VEHICLE_IMAGE, VEHICLE_POSE
 from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, FEATURE, INFRA_INPUTS, REPO, VEHICLE_INPUTS, Bus,
                                  start_node, stop, vehicle_diag, wait_ready)

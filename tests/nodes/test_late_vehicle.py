@@ -1,6 +1,6 @@
 """A vehicle node that comes up after the infrastructure node has sent a frame's feature (a late discovery
 match under load, a restarted vehicle node): the feature topic is TRANSIENT_LOCAL on both ends
-(msg_codec/qos.py), so the vehicle node still receives that feature and fuses the frame with it instead of
+(ros_runtime/qos.py), so the vehicle node still receives that feature and fuses the frame with it instead of
 waiting `wait_ms` and going vehicle-only."""
 from __future__ import annotations
 

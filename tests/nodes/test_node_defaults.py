@@ -26,8 +26,15 @@ def test_yaml_lists_every_parameter_with_its_default(module, yaml_file):
 
 
 def test_node_topics_are_the_project_topic_names():
+    """The nodes subscribe and publish relative names (they take a namespace), /diagnostics stays absolute;
+    the names are the ones docs/nodes.md documents."""
+    assert infra_node.TOPICS == {
+        "image": "infrastructure/camera/image/compressed", "info": "infrastructure/camera/camera_info",
+        "pose": "infrastructure/camera/pose", "feature": "infrastructure/emiff/feature", "diagnostics": "/diagnostics"}
+    assert vehicle_node.TOPICS == {
+        "image": "vehicle/camera/image/compressed", "info": "vehicle/camera/camera_info",
+        "cam_pose": "vehicle/camera/pose", "pose": "vehicle/pose", "feature": "infrastructure/emiff/feature",
+        "detections": "vehicle/emiff/detections", "diagnostics": "/diagnostics"}
     names = {v for k, v in vars(topics).items() if k.isupper() and isinstance(v, str) and v.startswith("/")}
     for module in (infra_node, vehicle_node):
-        for key, name in module.TOPICS.items():
-            assert ("/" + name.lstrip("/")) in names, (module.NAME, key, name)
-    assert len(names) == 12
+        assert {"/" + n.lstrip("/") for n in module.TOPICS.values()} <= names, module.NAME

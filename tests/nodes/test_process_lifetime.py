@@ -94,7 +94,7 @@ def test_sigkill_of_the_launcher_terminates_its_children(tmp_path):
 
 
 def _locks() -> dict[str, bool]:
-    from msg_codec.shm_clean import SHM, _LOCK, _owner_alive
+    from ros_runtime.shm_clean import SHM, _LOCK, _owner_alive
     return {n: _owner_alive(SHM / n) for n in os.listdir(SHM) if _LOCK.match(n)}
 
 
@@ -129,7 +129,7 @@ def test_demo_start_removes_the_shm_files_of_a_killed_process(ros_domain, tmp_pa
 
 def test_shm_clean_never_touches_a_live_segment(tmp_path):
     import fcntl
-    from msg_codec.shm_clean import clean_dead_segments
+    from ros_runtime.shm_clean import clean_dead_segments
     for base in ("fastrtps_0123456789abcdef", "fastrtps_fedcba9876543210", "fastrtps_port12345"):
         (tmp_path / base).write_bytes(b"x" * 100)
         (tmp_path / f"{base}_el").write_bytes(b"")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from msg_codec.ros_env import use_shm_profile  # noqa: E402
+from ros_runtime.ros_env import use_shm_profile  # noqa: E402
 
 # Sizes chosen so that lengths are not multiples of 4 (CDR padding) and cover small to 1 MB.
 PUB_DATA_SIZES = [1, 7, 1000, 4099, 65537, 1_000_003]
@@ -65,7 +65,7 @@ def _respond(node, a, stop) -> None:
     from visualization_msgs.msg import MarkerArray
     from msg_codec.camera import stamp_to_ns
     from msg_codec.markers import boxes_to_marker_array
-    from msg_codec.qos import DETECTIONS, SENSOR_SUB
+    from ros_runtime.qos import DETECTIONS, SENSOR_SUB
     pub = node.create_publisher(MarkerArray, "/vehicle/emiff/detections", DETECTIONS)
     log = open(a.out, "w")
 
@@ -98,7 +98,7 @@ def _pub(node, a, stop) -> None:
     from sensor_msgs.msg import CompressedImage
     from visualization_msgs.msg import MarkerArray
     from msg_codec.markers import boxes_to_marker_array
-    from msg_codec.qos import DETECTIONS, REPLAY_PUB
+    from ros_runtime.qos import DETECTIONS, REPLAY_PUB
     img_pub = node.create_publisher(CompressedImage, "/probe/image", REPLAY_PUB)
     box_pub = node.create_publisher(MarkerArray, "/probe/boxes", DETECTIONS)
     boxes = boxes_to_marker_array(np.array(PUB_BOXES), np.array(PUB_SCORES), 42_000_000_123)

@@ -51,7 +51,7 @@ def test_train_batch_size_and_epochs_zero(dair, tmp_path):
 def test_restamp_keeps_a_frame_on_one_stamp(dair, ros_domain):
     from replay.convert import TOPIC_TYPES
     from replay.mcap_io import message_stamp_ns, msg_class
-    from msg_codec.qos import REPLAY_PUB
+    from ros_runtime.qos import REPLAY_PUB
     from tests.nodes.harness import Bus
     _, mcap = dair
     bus = Bus(ros_domain)

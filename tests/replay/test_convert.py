@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from emiff_core.data import load_pairs
-from msg_codec.qos import parse_offered_qos
+from ros_runtime.qos import parse_offered_qos
 from replay import convert as conv
 from tests.core.dair_fixture import write_dair_fixture
 

@@ -1,7 +1,7 @@
 """Named QoS profiles of the project, and the rosbag2 text form of an offered QoS (docs/nodes.md, "QoS").
 
-They live in msg_codec, the package both sides of the link and the replay share, so the nodes need not
-import replay; this is the one msg_codec module that imports rclpy (rclpy.qos only).
+They live in ros_runtime, which both sides of the link and the replay share, so the nodes need not
+import replay (rclpy.qos only).
 
 - Sensor inputs of the nodes (images, camera_info, poses): BEST_EFFORT readers by default, because a
   BEST_EFFORT reader matches both RELIABLE publishers (`emiff replay`, `ros2 bag play`) and BEST_EFFORT

@@ -21,7 +21,11 @@ from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE, FeatureFrame, encode_
 from msg_codec.quantize import WireSetting
 
 
-class SetupError(ValueError):
+class InfraNodeError(ValueError):
+    """Root of the infrastructure node's errors."""
+
+
+class SetupError(InfraNodeError):
     """A node parameter that cannot work (checkpoint, preset, device, wire); one line, names the parameter."""
 
 

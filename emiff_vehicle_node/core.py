@@ -23,11 +23,15 @@ from emiff_core.model.views import ViewBatch
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE, Limits, decode_frame
 
 
-class SetupError(ValueError):
+class VehicleNodeError(ValueError):
+    """Root of the vehicle node's errors."""
+
+
+class SetupError(VehicleNodeError):
     """A node parameter that cannot work (checkpoint, preset, device); one line, names the parameter."""
 
 
-class FeatureMismatch(ValueError):
+class FeatureMismatch(VehicleNodeError):
     """A well-formed feature frame that this model cannot use (shape or padding of another preset)."""
 
 

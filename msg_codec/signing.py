@@ -51,7 +51,7 @@ class Replayed(SignatureError):
     """A correctly signed frame already accepted, or older than the replay window."""
 
 
-class KeyFileError(ValueError):
+class KeyFileError(CodecError):
     """A key file that cannot be read or is not an Ed25519 key; names the file."""
 
 

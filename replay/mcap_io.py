@@ -22,10 +22,12 @@ from typing import Iterable, Iterator
 
 from mcap.writer import CompressionType, Writer
 
+from replay.errors import ReplayError
+
 _MSG_TYPE_RE = re.compile(r"^([a-z][a-z0-9_]*)/msg/([A-Z][A-Za-z0-9]*)$")
 
 
-class McapIOError(Exception):
+class McapIOError(ReplayError):
     """Root of this module's errors; the message names the file or type and what was expected."""
 
 

@@ -25,13 +25,15 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, DataEnd, Message, Metadata, Schema
 from mcap.data_stream import ReadDataStream
 
+from replay.errors import ReplayError
+
 MAGIC = b"\x89MCAP0\r\n"
 MAX_CHUNK_BYTES = 1 << 30          # uncompressed size a chunk may declare (the writer's chunks are 4 MiB)
 _HEAD = struct.Struct("<BQ")       # opcode, record length
 _NAMES = {int(o): o.name for o in Opcode}
 
 
-class McapCorrupt(ValueError):
+class McapCorrupt(ReplayError, ValueError):
     """A record that failed its checks: the message names the file, the record, the offset and the expectation."""
 
 

@@ -10,8 +10,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from replay.errors import ReplayError
 
-class OutputPathError(ValueError):
+
+class OutputPathError(ReplayError, ValueError):
     """An output path that cannot be used; the message says which and why."""
 
 

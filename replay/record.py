@@ -26,6 +26,7 @@ import time
 from collections import Counter
 
 from replay.convert import TF_TYPE
+from replay.errors import ReplayError
 from replay.mcap_io import McapIOError, McapWriter, exact_cdr, message_stamp_ns, msg_class
 
 # Nodes that are always present and never recorded unless named: discovery noise.
@@ -33,7 +34,7 @@ _GRAPH_NOISE = ("/rosout", "/parameter_events")
 FLUSH_S = 0.5   # seconds of messages a recorder holds in memory at most (see the module docstring)
 
 
-class RecordError(Exception):
+class RecordError(ReplayError):
     """Recording could not start (topic never seen, ambiguous type); the message says which topic."""
 
 

@@ -20,6 +20,7 @@ import numpy as np
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE
 from msg_codec.signing import SUFFIX as SIGNED_SUFFIX, TRAILER_SIZE
 from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE
+from replay.errors import ReplayError
 from replay.pairs_meta import METADATA_PAIRS, PairRow, decode_pairs
 from replay.mcap_io import McapIOError, exact_cdr, iter_raw, msg_class, read_metadata
 
@@ -28,7 +29,7 @@ if TYPE_CHECKING:   # the ROS message modules load only when a recording is read
 
 
 
-class RecordResultsError(ValueError):
+class RecordResultsError(ReplayError, ValueError):
     """A recording that cannot be turned into results; the message names the file and what is missing."""
 
 

@@ -15,10 +15,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
+from ros_runtime.errors import RosRuntimeError
+
 Value = bool | int | float | str
 
 
-class ParamError(ValueError):
+class ParamError(RosRuntimeError):
     """A parameter value that cannot work; one line: parameter, value given, what is expected."""
 
 

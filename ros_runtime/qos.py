@@ -18,6 +18,8 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from ros_runtime.errors import RosRuntimeError
+
 
 def reliable(depth: int = 10, latched: bool = False) -> QoSProfile:
     """RELIABLE, keep the last `depth`, VOLATILE (or TRANSIENT_LOCAL if latched)."""
@@ -80,7 +82,7 @@ _NUMBERS = {"history": {"0": "system_default", "1": "keep_last", "2": "keep_all"
             "durability": {"0": "system_default", "1": "transient_local", "2": "volatile", "3": "unknown"}}
 
 
-class QosTextError(ValueError):
+class QosTextError(RosRuntimeError):
     """An `offered_qos_profiles` text that is not rosbag2's YAML list form; names the line."""
 
 

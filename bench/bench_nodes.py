@@ -134,7 +134,7 @@ class Plain:
 def run(a, work: Path) -> dict:
     from msg_codec.feature_frame import msg_to_frame_bytes
     from replay.convert import convert
-    from replay.synthetic.cli import generate
+    from replay.synthetic.dataset import generate
     from tests.nodes.harness import FEATURE
     root, n = a.data, 2 * a.pairs
     if root is None:

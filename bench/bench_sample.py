@@ -16,7 +16,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from replay.synthetic.cli import DEFAULT_SIZE, generate  # noqa: E402
+from replay.synthetic.dataset import DEFAULT_SIZE, generate  # noqa: E402
 from replay.synthetic.scene import FULL_SIZE  # noqa: E402
 
 

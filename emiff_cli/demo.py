@@ -61,7 +61,7 @@ def ensure_data(data: Path | None) -> Path:
         return data
     root = CACHE / f"demo_synthetic_seed{DEMO_SEED}"
     if not (root / "cooperative" / "data_info.json").is_file():
-        from replay.synthetic.cli import generate
+        from replay.synthetic.dataset import generate
         print(f"emiff demo: generating {DEMO_PAIRS} synthetic pairs (seed {DEMO_SEED}) into {root} (once)", file=sys.stderr)
         root.parent.mkdir(parents=True, exist_ok=True)
         generate(root, DEMO_PAIRS, DEMO_SEED, frames_per_scene=DEMO_FRAMES_PER_SCENE, workers=min(os.cpu_count() or 1, 2))

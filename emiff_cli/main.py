@@ -10,12 +10,12 @@ import sys
 
 # name -> (module with main(argv), one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "sample": ("replay.synthetic.cli", "write a synthetic DAIR-V2X-C-format folder"),
-    "convert": ("replay.convert", "DAIR-V2X-C folder -> MCAP of the replay topics"),
-    "replay": ("replay.play_cli", "publish an MCAP's topics with the recorded timing"),
-    "record": ("replay.record", "record topics to an MCAP"),
-    "recover": ("replay.recover", "the messages of an unfinished MCAP (killed recorder) as a finalised one"),
-    "topic": ("replay.topic_tools", "topic list|hz|bw|echo (the ros2 command is not on PyPI)"),
+    "sample": ("emiff_cli.sample_cmd", "write a synthetic DAIR-V2X-C-format folder"),
+    "convert": ("emiff_cli.convert_cmd", "DAIR-V2X-C folder -> MCAP of the replay topics"),
+    "replay": ("emiff_cli.replay_cmd", "publish an MCAP's topics with the recorded timing"),
+    "record": ("emiff_cli.record_cmd", "record topics to an MCAP"),
+    "recover": ("emiff_cli.recover_cmd", "the messages of an unfinished MCAP (killed recorder) as a finalised one"),
+    "topic": ("emiff_cli.topic_cmd", "topic list|hz|bw|echo (the ros2 command is not on PyPI)"),
     "model": ("emiff_cli.model_cmd", "print a preset's shapes, parameters, MACs and transmitted bytes"),
     "checkpoint": ("emiff_cli.checkpoint_cmd", "export a training checkpoint for shipping, or show one"),
     "train": ("emiff_core.train", "train a preset/variant on a DAIR-V2X-C folder"),

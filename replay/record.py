@@ -19,15 +19,13 @@ Library use (the demo records inputs, features, detections and GT into one MCAP)
 """
 from __future__ import annotations
 
-import argparse
-import sys
 import threading
 import time
 from collections import Counter
 
 from replay.convert import TF_TYPE
 from replay.errors import ReplayError
-from replay.mcap_io import McapIOError, McapWriter, exact_cdr, message_stamp_ns, msg_class
+from replay.mcap_io import McapWriter, exact_cdr, message_stamp_ns, msg_class
 
 # Nodes that are always present and never recorded unless named: discovery noise.
 _GRAPH_NOISE = ("/rosout", "/parameter_events")
@@ -151,48 +149,3 @@ def record(topics: list[str], out: str, duration_s: float | None = None, count: 
     finally:
         writer.abort()  # no-op after close(); drops the partial only when close() was never reached
         node.destroy_node()
-
-
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="emiff record", description=__doc__.split("\n")[0])
-    p.add_argument("topics", nargs="+", help="topics to record")
-    p.add_argument("-o", "--output", required=True, help="output .mcap")
-    p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
-    p.add_argument("--count", type=int, default=None, help="stop after N messages (on --count-topic, else on each)")
-    p.add_argument("--count-topic", default=None, help="the topic --count counts")
-    p.add_argument("--discover-timeout", type=float, default=10.0, help="seconds to wait for each topic (default 10)")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    a = _parser().parse_args(argv)
-    if a.count_topic is not None and a.count_topic not in a.topics:
-        print(f"emiff record: --count-topic {a.count_topic} is not among the recorded topics", file=sys.stderr)
-        return 2
-    for name, v in (("--duration", a.duration), ("--count", a.count), ("--discover-timeout", a.discover_timeout)):
-        if v is not None and v <= 0:
-            print(f"emiff record: {name} {v}: expected a positive number", file=sys.stderr)
-            return 2
-    from replay.out_path import OutputPathError, check_output
-    try:
-        check_output(a.output, what="-o")
-    except OutputPathError as e:
-        print(f"emiff record: {e}", file=sys.stderr)
-        return 2
-    from ros_runtime.ros_env import init_tool
-    stop = init_tool()  # SIGINT/SIGTERM set `stop`: finalise the file, exit 0
-    import rclpy
-    args_meta = {"topics": " ".join(a.topics), "duration": str(a.duration or ""), "count": str(a.count or ""),
-                 "count_topic": a.count_topic or ""}
-    try:
-        counts = record(a.topics, a.output, a.duration, a.count, a.count_topic, a.discover_timeout, stop,
-                        metadata={"emiff.record": args_meta})
-    except (RecordError, McapIOError) as e:
-        print(f"emiff record: {e}", file=sys.stderr)
-        return 2
-    finally:
-        rclpy.try_shutdown()
-    for topic in a.topics:
-        print(f"  {topic:<42} {counts[topic]:>7}")
-    print(f"record summary: messages={sum(counts.values())} file={a.output}", flush=True)
-    return 0

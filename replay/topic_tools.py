@@ -12,13 +12,11 @@ hz/bw/echo end by themselves with --count N or --duration S and then print one `
 """
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 import threading
 import time
 
-from replay.mcap_io import McapIOError, exact_cdr, msg_class
+from replay.mcap_io import exact_cdr, msg_class
 
 
 def _stats(values: list[float]) -> tuple[float, float, float, float]:
@@ -28,7 +26,7 @@ def _stats(values: list[float]) -> tuple[float, float, float, float]:
     return mean, min(values), max(values), math.sqrt(sum((v - mean) ** 2 for v in values) / n)
 
 
-class _Tool:
+class TopicTool:
     """Subscribe to one topic (type from the graph, publishers' QoS) and count/stop as asked.
     LIVE_ONLY: a VOLATILE reader even for TRANSIENT_LOCAL writers (the feature topic), so a rate or bandwidth
     is not inflated by the writers' history arriving at once on match."""
@@ -71,7 +69,7 @@ class _Tool:
                 next_report = now + 1.0
 
 
-class _Hz(_Tool):
+class Hz(TopicTool):
     LIVE_ONLY = True
 
     def __init__(self, *args, window: int = 100, **kw):
@@ -98,7 +96,7 @@ class _Hz(_Tool):
         return f"hz summary: topic={self.topic} messages={self.received} {self._line() or 'rate_hz=nan'}"
 
 
-class _Bw(_Tool):
+class Bw(TopicTool):
     LIVE_ONLY = True
 
     def __init__(self, *args, each: bool = False, **kw):
@@ -187,7 +185,7 @@ def _diagnostics_lines(msg) -> list[str]:
     return lines
 
 
-class _Echo(_Tool):
+class Echo(TopicTool):
     def handle(self, msg, _t: float) -> None:
         from msg_codec.errors import CodecError
         lines = [f"--- {self.topic} [{self.type_name}] #{self.received}"]
@@ -206,65 +204,7 @@ class _Echo(_Tool):
         return f"echo summary: topic={self.topic} messages={self.received}"
 
 
-def _list(node, wait_s: float) -> None:
+def list_topics(node, wait_s: float) -> None:
     time.sleep(wait_s)  # discovery runs in Fast DDS threads; the graph fills while we wait
     for name, types in sorted(node.get_topic_names_and_types()):
         print(f"{name} [{', '.join(types)}]")
-
-
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="emiff topic", description=__doc__.split("\n")[0])
-    sub = p.add_subparsers(dest="cmd", required=True)
-    ls = sub.add_parser("list", help="topic names and types")
-    # A new participant here sees the others only after up to ~3 s (Fast DDS answers at its periodic
-    # participant announcement; measured 0.02-3.1 s with and without the SHM profile), hence 3.5 s.
-    ls.add_argument("--wait", type=float, default=3.5, help="seconds of discovery before listing (default 3.5)")
-    for name, text in (("hz", "receive rate"), ("bw", "exact bytes per message"), ("echo", "print messages")):
-        s = sub.add_parser(name, help=text)
-        s.add_argument("topic")
-        s.add_argument("--count", type=int, default=None, help="stop after N messages")
-        s.add_argument("--duration", type=float, default=None, help="stop after S seconds")
-        s.add_argument("--discover-timeout", type=float, default=10.0, help="seconds to wait for the topic")
-        if name == "hz":
-            s.add_argument("--window", type=int, default=100, help="deltas in the statistics window (default 100)")
-        if name == "bw":
-            s.add_argument("--each", action="store_true", help="print the size of every message")
-    return p
-
-
-def _make_tool(a: argparse.Namespace, node):
-    common = (node, a.topic, a.count, a.duration, a.discover_timeout)
-    if a.cmd == "hz":
-        return _Hz(*common, raw=True, window=a.window)
-    if a.cmd == "bw":
-        return _Bw(*common, raw=True, each=a.each)
-    return _Echo(*common, raw=False)
-
-
-def main(argv: list[str] | None = None) -> int:
-    a = _parser().parse_args(argv)
-    for name in ("count", "duration", "window"):
-        v = getattr(a, name, None)
-        if v is not None and v <= 0:
-            print(f"emiff topic {a.cmd}: --{name} {v}: expected a positive number", file=sys.stderr)
-            return 2
-    from ros_runtime.ros_env import init_tool
-    stop = init_tool()
-    import rclpy
-
-    from replay.record import RecordError
-    node = rclpy.create_node("emiff_topic")
-    try:
-        if a.cmd == "list":
-            _list(node, a.wait)
-            return 0
-        tool = _make_tool(a, node)
-        tool.spin(stop)
-        print(tool.summary(), flush=True)
-        return 0
-    except (RecordError, McapIOError) as e:
-        print(f"emiff topic {a.cmd}: {e}", file=sys.stderr)
-        return 2
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()

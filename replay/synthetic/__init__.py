@@ -3,7 +3,7 @@
 scene.py (world, traffic via traffic.py, rigs, timing) -> render.py (+ ground.py) -> labels.py, pcd.py ->
 layout.py (the released file layout and schemas, spec/dair_v2x.md §1-§4).
 """
-from replay.synthetic.cli import generate
+from replay.synthetic.dataset import generate
 from replay.synthetic.render import render_view
 from replay.synthetic.scene import Scene, build_scene
 

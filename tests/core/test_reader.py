@@ -279,7 +279,7 @@ def test_jpeg_size_reads_the_frame_header(tmp_path):
 
 def test_reads_a_synthetic_folder(tmp_path):
     """`emiff sample` output (replay/synthetic, written by another module) reads cleanly and consistently."""
-    from replay.synthetic.cli import main as sample_main
+    from emiff_cli.sample_cmd import main as sample_main
     out = tmp_path / "syn"
     assert sample_main([str(out), "--pairs", "6", "--seed", "3", "--image-size", "96x64",
                         "--frames-per-scene", "2", "--workers", "1"]) == 0

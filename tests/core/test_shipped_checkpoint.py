@@ -11,7 +11,7 @@ from emiff_core.infer import predict_split
 from emiff_core.model.detector import EmiffDetector
 from emiff_core.results import read_results
 from emiff_cli.eval_cmd import score
-from replay.synthetic.cli import generate
+from replay.synthetic.dataset import generate
 
 # AP_BEV@0.5 overall (percent, DAIR protocol) on the 10 unseen pairs below must reach this. The shipped
 # model scored 11.19 there when it was committed (40.22 on the 180-pair val split, MAKING.md; the 10 pairs

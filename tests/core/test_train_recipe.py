@@ -16,7 +16,7 @@ SMALL = ["--set", "image_size=[128,72]", "--set", "train_scales=[[120,68],[136,7
 
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
-    from replay.synthetic.cli import main as sample_main
+    from emiff_cli.sample_cmd import main as sample_main
     root = tmp_path_factory.mktemp("syn") / "dair"
     assert sample_main([str(root), "--pairs", "4", "--seed", "3", "--image-size", "256x144"]) == 0
     return root

@@ -57,7 +57,7 @@ def make_tiny_checkpoint(path: Path):
 def tiny_set(tmp_path_factory) -> TinySet:
     from emiff_core.data import load_pairs
     from replay.convert import convert
-    from replay.synthetic.cli import generate
+    from replay.synthetic.dataset import generate
     base = tmp_path_factory.mktemp("tiny_set")
     root = base / "dair"
     # the released files' forms, a non-rigid infrastructure camera (det 0.81) included: the nodes get it

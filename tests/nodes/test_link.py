@@ -168,7 +168,7 @@ def test_capture_classes_samples_and_survives_truncated_packets():
 
 
 def test_replay_shift_stamps_needs_start_at():
-    from replay.play_cli import _options, _parser
+    from emiff_cli.replay_cmd import _options, _parser
     with pytest.raises(ValueError, match="--shift-stamps needs --start-at"):
         _options(_parser().parse_args(["x.mcap", "--shift-stamps"]))
     opts = _options(_parser().parse_args(["x.mcap", "--start-at", "123", "--shift-stamps"]))

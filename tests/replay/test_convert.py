@@ -15,6 +15,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from emiff_core.data import load_pairs
 from ros_runtime.qos import parse_offered_qos
+from emiff_cli.convert_cmd import main as convert_main
 from replay import convert as conv
 from tests.core.dair_fixture import write_dair_fixture
 
@@ -140,7 +141,7 @@ def synthetic_release(tmp_path_factory) -> Path:
 def test_mcap_decodes_independently_to_the_dataset(source, request, tmp_path, capsys):
     root = request.getfixturevalue(source)
     out = tmp_path / "pairs.mcap"
-    assert conv.main([str(root), str(out), "--no-progress"]) == 0
+    assert convert_main([str(root), str(out), "--no-progress"]) == 0
     printed = capsys.readouterr().out
     pairs = load_pairs(root)
     assert f"{conv.VEHICLE_IMAGE:<42} {len(pairs):>7} msgs" in printed
@@ -203,7 +204,7 @@ def test_mcap_decodes_independently_to_the_dataset(source, request, tmp_path, ca
 
 def test_split_limit_and_async_are_applied(dair, tmp_path):
     out = tmp_path / "a.mcap"
-    assert conv.main([str(dair), str(out), "--async-k", "1", "--limit", "1", "--no-progress"]) == 0
+    assert convert_main([str(dair), str(out), "--async-k", "1", "--limit", "1", "--no-progress"]) == 0
     pair = load_pairs(dair, async_k=1, limit=1)[0]
     rows, _, meta = decode_all(out)
     assert len([r for r in rows if not r[1].topic.startswith("/tf")]) == 8
@@ -213,7 +214,7 @@ def test_split_limit_and_async_are_applied(dair, tmp_path):
     assert meta[conv.METADATA_CONVERT]["async_k"] == "1"
 
     out2 = tmp_path / "val.mcap"
-    assert conv.main([str(dair), str(out2), "--split", "val", "--no-progress"]) == 0
+    assert convert_main([str(dair), str(out2), "--split", "val", "--no-progress"]) == 0
     ids = [r[1] for r in json.loads(decode_all(out2)[2][conv.METADATA_PAIRS]["pairs"])]
     assert ids == [p.vehicle_id for p in load_pairs(dair, split="val")]
 
@@ -231,7 +232,7 @@ def test_failure_mid_conversion_leaves_no_file(dair, tmp_path, monkeypatch, exc)
     monkeypatch.setattr(conv, "pair_messages", failing)
     out = tmp_path / "x.mcap"
     if isinstance(exc, KeyboardInterrupt):
-        assert conv.main([str(dair), str(out), "--no-progress"]) == 130
+        assert convert_main([str(dair), str(out), "--no-progress"]) == 130
     else:
         with pytest.raises(RuntimeError, match="disk on fire"):
             conv.convert(dair, out, progress=False)
@@ -240,7 +241,7 @@ def test_failure_mid_conversion_leaves_no_file(dair, tmp_path, monkeypatch, exc)
 
 
 def test_reader_errors_are_one_line_exit_2(tmp_path, capsys):
-    assert conv.main([str(tmp_path / "nowhere"), str(tmp_path / "o.mcap"), "--no-progress"]) == 2
+    assert convert_main([str(tmp_path / "nowhere"), str(tmp_path / "o.mcap"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("emiff convert:") and len(err.splitlines()) == 1 and "nowhere" in err
     assert not (tmp_path / "o.mcap").exists()
@@ -296,7 +297,7 @@ def test_gt_corners_project_from_the_mcap_alone_as_with_the_released_matrices(so
     mcap_ros2, equal the released projection P (raw JSON matrices) within 0.5 px; a camera is non-rigid."""
     dair = request.getfixturevalue(source)
     out = tmp_path / "pairs.mcap"
-    assert conv.main([str(dair), str(out), "--no-progress"]) == 0
+    assert convert_main([str(dair), str(out), "--no-progress"]) == 0
     rows, _, meta = decode_all(out)
     by_pair = defaultdict(dict)
     for _, channel, message, msg in rows:

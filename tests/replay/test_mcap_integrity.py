@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from replay import convert as conv
+from emiff_cli.convert_cmd import main as convert_main
 from tests.core.dair_fixture import write_dair_fixture
 
 EMIFF = str(Path(sys.executable).with_name("emiff"))
@@ -61,7 +61,7 @@ def dair(tmp_path_factory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("dair")
     write_dair_fixture(root)
     out = root.parent / "pairs.mcap"
-    assert conv.main([str(root), str(out), "--no-progress"]) == 0
+    assert convert_main([str(root), str(out), "--no-progress"]) == 0
     return root, out
 
 

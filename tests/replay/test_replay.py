@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from emiff_cli.convert_cmd import main as convert_main
 from replay import convert as conv
 from replay.mcap_io import iter_raw, read_summary
 from tests.core.dair_fixture import write_dair_fixture
@@ -30,7 +31,7 @@ def small_mcap(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("dair") / "dair"
     write_dair_fixture(root)
     out = root.parent / "pairs.mcap"      # never inside the dataset (emiff convert refuses that)
-    assert conv.main([str(root), str(out), "--no-progress"]) == 0
+    assert convert_main([str(root), str(out), "--no-progress"]) == 0
     return out
 
 
@@ -41,7 +42,7 @@ def full_size_mcap(tmp_path_factory) -> Path:
     subprocess.run([EMIFF, "sample", str(root / "dair"), "--pairs", "1", "--seed", "3", "--full-size"],
                    check=True, capture_output=True, timeout=300)
     out = root / "full.mcap"
-    assert conv.main([str(root / "dair"), str(out), "--no-progress"]) == 0
+    assert convert_main([str(root / "dair"), str(out), "--no-progress"]) == 0
     return out
 
 

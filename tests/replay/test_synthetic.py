@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from replay.synthetic import layout
-from replay.synthetic.cli import generate, main
+from emiff_cli.sample_cmd import main
+from replay.synthetic.dataset import generate
 from replay.synthetic.pcd import read_pcd_binary
 from replay.synthetic.render import render_view
 from replay.synthetic.scene import build_scene

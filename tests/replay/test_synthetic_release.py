@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from replay.synthetic import layout
-from replay.synthetic.cli import generate
+from replay.synthetic.dataset import generate
 from replay.synthetic.render import render_view
 from replay.synthetic.scene import build_scene
 from tests.replay.test_synthetic import FRAMES, PAIRS, SEED, SIZE, _T, _check_view, _clean, _load, _project
@@ -141,7 +141,7 @@ def test_reader_keeps_the_first_pair_and_projects_the_same(release, caplog):
 
 
 def test_release_quirks_option_of_the_cli(tmp_path):
-    from replay.synthetic.cli import main
+    from emiff_cli.sample_cmd import main
     out = tmp_path / "q"
     assert main([str(out), "--pairs", "3", "--seed", "1", "--image-size", "96x64", "--frames-per-scene", "3",
                  "--workers", "1", "--release-quirks"]) == 0

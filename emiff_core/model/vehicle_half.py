@@ -111,7 +111,8 @@ class VehicleHalf(nn.Module):
         if (f_veh is not None and f_inf is not None and not self.cfg.mask_aware_fusion
                 and f_veh.shape == f_inf.shape):   # both views in one grid_sample, the same values (voxel.py)
             keep = self._valid(infra_valid, f_inf.shape[0], f_inf.device)
-            return sample_mean([f_veh, f_inf], [view_v, view_i], self.cfg, 2, None if keep.all() else keep)
+            all_kept = keep.device.type == "meta" or bool(keep.all())   # meta: emiff model's shape-only pass
+            return sample_mean([f_veh, f_inf], [view_v, view_i], self.cfg, 2, None if all_kept else keep)
         vols, masks = [], []
         if f_veh is not None:
             vol, mask = sample_view(f_veh, view_v, self.cfg)         # (B, C, X, Y, Z), (B, 1, X, Y, Z)

@@ -18,3 +18,4 @@
     threads: 0                # torch intra-op threads, 0 = every core this process may use
     sensor_qos: best_effort   # best_effort matches RELIABLE and BEST_EFFORT publishers; reliable: lossless replays
     frame_id: infrastructure_camera   # header.frame_id of the feature messages
+    sign_key: ""              # "" = unsigned frames; a private key from `emiff keygen` signs every frame (docs/reliability.md)

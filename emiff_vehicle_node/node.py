@@ -7,7 +7,11 @@ wait_ms deadlines are kept while a frame runs; all torch work (loading, warm-up,
 ModelThread (emiff_core/model_thread.py: a model run from another thread than the one that loaded it was
 1.6x slower, docs/realtime.md). Frames leave the pairing in order and the model thread runs them in that
 order: one detections message per frame.
-A bad feature costs one error line and is dropped; its frame then runs vehicle-only.
+A bad feature costs one error line and is dropped; its frame then runs vehicle-only. Any failure while handling
+one input or one frame costs that frame (error lines rate-limited, with a count); a frame that fails (bad image,
+insane pose, a model exception) still gets its detections message (no boxes) with an ERROR status in
+/diagnostics (frames_failed), never a vehicle-only one. More than JOBS_MAX frames waiting for the model: the new
+one is dropped and counted (frames_dropped, docs/reliability.md).
 
 Topic names are relative (docs/nodes.md): `-r __ns:=/car3` moves them all, `-r name:=other` remaps one.
 Parameters: the PARAMS table (msg_codec/params.py checks them; runtime changes where marked).
@@ -18,6 +22,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage
 from visualization_msgs.msg import MarkerArray
@@ -30,15 +35,16 @@ from emiff_vehicle_node.assemble import FrameAssembler
 from emiff_vehicle_node.pairing import Pairing
 from msg_codec.camera import camera_info_arrays, camera_info_r, join_camera, pose_to_T, stamp_to_ns
 from msg_codec.diagnostics import Level, diagnostic_array
-from msg_codec.errors import CodecError
 from msg_codec.feature_frame import msg_to_frame_bytes
 from msg_codec.markers import boxes_to_marker_array
 from msg_codec.params import Param, ParamError, above, at_least, declare, watch
 from msg_codec.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_QOS
+from msg_codec.rate_log import RateLimitedLog
 
 NAME = "emiff_vehicle_node"
 # Pairing deadline check (and the model thread's health). Always on; an idle tick costs microseconds.
 TIMER_S = 0.01
+JOBS_MAX = 8   # frames queued for the model thread; beyond, a frame is dropped (counted): bounded memory and latency
 TOPICS = {"image": "vehicle/camera/image/compressed", "info": "vehicle/camera/camera_info",
           "cam_pose": "vehicle/camera/pose", "pose": "vehicle/pose", "feature": "infrastructure/emiff/feature",
           "detections": "vehicle/emiff/detections", "diagnostics": "/diagnostics"}
@@ -57,6 +63,10 @@ PARAMS = (
     Param("sensor_qos", "best_effort", "camera and pose subscriptions: best_effort matches every publisher",
           choices=tuple(SENSOR_QOS)),
     Param("frame_id", "vehicle_lidar", "frame of the detections (the vehicle LiDAR frame)"),
+    Param("trusted_keys", "", "'' = accept unsigned features; else comma-separated public key files: only "
+          "features signed by one of them (docs/reliability.md)"),
+    Param("replay_window_ms", 2000.0, "with trusted_keys: a feature this much older than the newest of its key "
+          "is refused, as is a stamp seen before", above(0.0)),
 )
 
 
@@ -76,7 +86,11 @@ class VehicleNode(Node):
         self.frames = FrameAssembler(p["pose_buffer"], p["max_pose_gap_ms"], p["pose_wait_ms"])
         self.camera_r = None   # CameraInfo r of the vehicle camera; set with K, so every frame has it
         self.pairing = Pairing(p["max_age_ms"], p["wait_ms"])
-        self.counts = {"frames_fused": 0, "frames_vehicle_only": 0, "bad_features": 0, "frames_skipped": 0}
+        self.verifier = core.load_verifier(p["trusted_keys"], p["replay_window_ms"])
+        self.errors = RateLimitedLog(self.get_logger().error)     # 10 lines at once, then one per second
+        self.warnings = RateLimitedLog(self.get_logger().warning)
+        self.counts = {"frames_fused": 0, "frames_vehicle_only": 0, "bad_features": 0, "frames_skipped": 0,
+                       "frames_failed": 0, "bad_inputs": 0, "frames_dropped_overload": 0, "frames_lost_dds": 0}
         self.io_s = self.compute_s = self.model_s = 0.0   # seconds in io / compute callbacks, in the model call
         self.det_pub = self.create_publisher(MarkerArray, TOPICS["detections"], DETECTIONS)
         self.diag = self.create_publisher(DiagnosticArray, TOPICS["diagnostics"], DIAGNOSTICS)
@@ -85,7 +99,9 @@ class VehicleNode(Node):
         sensor = SENSOR_QOS[p["sensor_qos"]]
         for key, cls, cb in (("pose", PoseStamped, self.on_pose), ("cam_pose", PoseStamped, self.on_camera_pose),
                              ("info", CameraInfo, self.on_info), ("image", CompressedImage, self.on_image)):
-            self.create_subscription(cls, TOPICS[key], lambda msg, cb=cb: self._timed(cb, msg), sensor)
+            events = SubscriptionEventCallbacks(message_lost=lambda info, key=key: self.on_lost(key, info))
+            self.create_subscription(cls, TOPICS[key], lambda msg, cb=cb: self._timed(cb, msg), sensor,
+                                     event_callbacks=events)
         watch(self, PARAMS, self.apply_param)
         self.get_logger().info(
             f"ready: preset {self.cfg.preset} variant {self.cfg.variant} on {p['device']} (fast {p['fast']}, "
@@ -109,10 +125,18 @@ class VehicleNode(Node):
         t0 = time.perf_counter()
         try:
             cb(msg)
-        except CodecError as e:  # a malformed pose or camera_info: one line, the node stays up
-            self.get_logger().error(f"{type(msg).__name__} at stamp {stamp_to_ns(msg.header.stamp)} dropped: {e}")
-        self.assemble()
+            self.assemble()
+        except Exception as e:  # noqa: BLE001 - any failure on one input costs that input, never the process
+            self.counts["bad_inputs"] += 1
+            self.errors("input", f"{type(msg).__name__} at stamp {stamp_to_ns(msg.header.stamp)} dropped "
+                                 f"({self.counts['bad_inputs']} so far): {type(e).__name__}: {e}")
         self.io_s += time.perf_counter() - t0
+
+    def on_lost(self, key: str, info) -> None:
+        """Messages of one input topic the middleware reports lost before delivery (images: frames_lost_dds)."""
+        if key == "image":
+            self.counts["frames_lost_dds"] += int(info.total_count_change)
+        self.warnings("lost", f"{info.total_count_change} message(s) on input {key} lost before delivery")
 
     def on_pose(self, msg: PoseStamped) -> None:
         self.frames.add_pose(stamp_to_ns(msg.header.stamp), pose_to_T(msg))
@@ -134,7 +158,7 @@ class VehicleNode(Node):
         done, skipped = self.frames.ready(time.monotonic_ns())
         for s in skipped:
             self.counts["frames_skipped"] += 1
-            self.get_logger().warning(f"vehicle frame at stamp {s.stamp_ns} skipped: {s.reason} "
+            self.warnings("skipped", f"vehicle frame at stamp {s.stamp_ns} skipped: {s.reason} "
                                       f"({self.counts['frames_skipped']} skipped so far)")
         for frame in done:
             self.pairing.add_frame(frame, frame.stamp_ns, time.monotonic_ns())
@@ -144,12 +168,13 @@ class VehicleNode(Node):
     def on_feature(self, msg: CompressedImage) -> None:
         t0 = time.perf_counter()
         try:
-            feature = core.decode_feature(msg_to_frame_bytes(msg), self.cfg)
-        except (CodecError, core.FeatureMismatch) as e:
+            feature = core.decode_feature_msg(msg.format, msg_to_frame_bytes(msg), self.cfg, self.verifier)
+        except Exception as e:  # noqa: BLE001 - CodecError, FeatureMismatch, SignatureError, or anything else
             self.counts["bad_features"] += 1
             self.io_s += time.perf_counter() - t0
-            self.get_logger().error(f"bad feature message (stamp {stamp_to_ns(msg.header.stamp)}, {len(msg.data)} B, "
-                                    f"format {msg.format!r}) dropped: {type(e).__name__}: {e}")
+            self.errors("feature", f"bad feature message (stamp {stamp_to_ns(msg.header.stamp)}, {len(msg.data)} B, "
+                                   f"format {msg.format!r}) dropped ({self.counts['bad_features']} so far): "
+                                   f"{type(e).__name__}: {e}")
             return
         self.pairing.add_feature(feature.stamp_ns, feature)
         self.release()
@@ -164,6 +189,11 @@ class VehicleNode(Node):
         self.assemble()
         if self.pairing.waiting():
             for job in self.pairing.ready(time.monotonic_ns()):
+                if self.worker.pending() >= JOBS_MAX:
+                    self.counts["frames_dropped_overload"] += 1
+                    self.warnings("overload", f"vehicle frame at stamp {job.stamp_ns} dropped: {JOBS_MAX} frames "
+                                              f"wait for the model ({self.counts['frames_dropped_overload']} so far)")
+                    continue
                 self.worker.submit(self.run, job)
 
     def destroy_node(self) -> None:
@@ -179,13 +209,16 @@ class VehicleNode(Node):
             inp = core.VehicleInput(f.jpeg, f.K, T_world_cam, f.T_world_vehicle_lidar, f.stamp_ns)
             out = core.run_vehicle(self.cfg, loaded[1], inp, feature)
             dets, values = out.detections, dict(out.timings_ms)
-        except (CodecError, ValueError, RuntimeError) as e:  # one bad frame: publish no boxes, stay up
-            self.get_logger().error(f"vehicle frame at stamp {f.stamp_ns} failed: {type(e).__name__}: {e}")
-            dets, values, feature = Detections.empty(), {"error": f"{type(e).__name__}: {e}"}, None
+            failed = None
+        except Exception as e:  # noqa: BLE001 - bad input or a model crash: this frame fails, the node stays up
+            failed = f"{type(e).__name__}: {e}"
+            self.errors("frame", f"vehicle frame at stamp {f.stamp_ns} failed "
+                                 f"({self.counts['frames_failed'] + 1} so far): {failed}")
+            dets, values, feature = Detections.empty(), {"error": failed}, None
         self.det_pub.publish(boxes_to_marker_array(dets.boxes, dets.scores, f.stamp_ns, self.frame_id, ns="car"))
         fused = feature is not None
         self.compute_s += time.perf_counter() - t0
-        self.counts["frames_fused" if fused else "frames_vehicle_only"] += 1
+        self.counts["frames_failed" if failed else "frames_fused" if fused else "frames_vehicle_only"] += 1
         self.model_s += values.get("model_ms", 0.0) / 1e3
         values.update(fused=int(fused), reason=job.reason, waited_ms=job.waited_ns / 1e6, boxes=len(dets),
                       pose=f.pose_status, pose_gap_ms=f.pose_gap_ns / 1e6,
@@ -193,9 +226,12 @@ class VehicleNode(Node):
                       feature_age_ms=(f.stamp_ns - feature.stamp_ns) / 1e6 if fused else -1.0,
                       feature_payload_bytes=feature.payload_bytes if fused else 0,
                       feature_frame_bytes=feature.frame_bytes if fused else 0,
+                      frames_dropped=(self.counts["frames_skipped"] + self.counts["frames_dropped_overload"]
+                                      + self.counts["frames_lost_dds"]), queue_jobs=self.worker.pending(),
                       frame_ms=1e3 * (time.perf_counter() - t0), io_s=self.io_s, compute_s=self.compute_s,
                       model_s=self.model_s, **self.counts)
         t_diag = time.perf_counter()
-        self.diag.publish(diagnostic_array(f.stamp_ns, NAME, Level.OK if fused else Level.WARN,
-                                           "fused" if fused else "vehicle-only", values, self.frame_id))
+        level, text = ((Level.ERROR, "error") if failed else (Level.OK, "fused") if fused
+                       else (Level.WARN, "vehicle-only"))
+        self.diag.publish(diagnostic_array(f.stamp_ns, NAME, level, text, values, self.frame_id))
         self.io_s += time.perf_counter() - t_diag   # this diagnostics message: in the next frame's io_s

@@ -9,6 +9,10 @@ deserialised copy) else the receive time; publish_time = receive time.
 TF: tf2_msgs is not on PyPI, so /tf cannot be subscribed here; when pose topics of the replay are recorded
 (and /tf is not), /tf and /tf_static are derived from them as `emiff convert` writes them (msg_codec/tf.py).
 The file is finalised on Ctrl-C/SIGTERM too: a recorder keeps what it got (OUT.partial, then rename).
+Killed without a chance to finalise (kill -9, power loss), OUT.partial holds every message older than
+FLUSH_S (the open chunk is closed and fsynced every FLUSH_S, checked at each message and every 50 ms):
+at most FLUSH_S + 50 ms of data (< 1 s) is lost. `emiff replay` / `emiff eval --mcap` read such a file and
+say how many messages they recovered; `emiff recover OUT.partial OUT.mcap` makes a finalised copy.
 
 Library use (the demo records inputs, features, detections and GT into one MCAP):
     writer = McapWriter(out); rec = Recorder(node, writer, topics)   # then spin node; writer.close()
@@ -26,6 +30,7 @@ from replay.mcap_io import McapIOError, McapWriter, exact_cdr, message_stamp_ns,
 
 # Nodes that are always present and never recorded unless named: discovery noise.
 _GRAPH_NOISE = ("/rosout", "/parameter_events")
+FLUSH_S = 0.5   # seconds of messages a recorder holds in memory at most (see the module docstring)
 
 
 class RecordError(Exception):
@@ -94,6 +99,11 @@ class Recorder:
                     self.writer.write(tf_topic, TF_TYPE, tf_data, tf_stamp, receive_ns)
         return on_message
 
+    def tick(self) -> None:
+        """Flush on the time bound while no message arrives (call it from the spin loop)."""
+        with self._lock:
+            self.writer.maybe_flush()
+
 
 def _drain(node, rec: Recorder, limit_s: float = 1.0) -> None:
     """After Ctrl-C / SIGTERM: write the samples the readers already hold (delivered and acknowledged, not yet
@@ -115,7 +125,7 @@ def record(topics: list[str], out: str, duration_s: float | None = None, count: 
     import rclpy
     stop = stop or threading.Event()
     node = rclpy.create_node("emiff_record")
-    writer = McapWriter(out, library="emiff record")
+    writer = McapWriter(out, library="emiff record", flush_s=FLUSH_S)
     try:
         try:
             rec = Recorder(node, writer, topics, discover_timeout_s, stop=stop)
@@ -128,6 +138,7 @@ def record(topics: list[str], out: str, duration_s: float | None = None, count: 
         watched = [count_topic] if count_topic else list(rec.types)
         while not stop.is_set():
             rclpy.spin_once(node, timeout_sec=0.05)
+            rec.tick()
             if t_end is not None and time.monotonic() >= t_end:
                 break
             if count is not None and all(rec.counts[t] >= count for t in watched):
@@ -161,6 +172,12 @@ def main(argv: list[str] | None = None) -> int:
         if v is not None and v <= 0:
             print(f"emiff record: {name} {v}: expected a positive number", file=sys.stderr)
             return 2
+    from replay.out_path import OutputPathError, check_output
+    try:
+        check_output(a.output, what="-o")
+    except OutputPathError as e:
+        print(f"emiff record: {e}", file=sys.stderr)
+        return 2
     from msg_codec.ros_env import init_tool
     stop = init_tool()  # SIGINT/SIGTERM set `stop`: finalise the file, exit 0
     import rclpy

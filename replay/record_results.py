@@ -10,6 +10,7 @@ with the pair's infrastructure stamp; 0 for a vehicle-only frame or when ab_from
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -17,6 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE
+from msg_codec.signing import SUFFIX as SIGNED_SUFFIX, TRAILER_SIZE
 from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE
 from replay.pairs_meta import METADATA_PAIRS, PairRow, decode_pairs
 from replay.mcap_io import McapIOError, exact_cdr, iter_raw, msg_class, read_metadata
@@ -47,6 +49,7 @@ class Recording:
     pairs: list[PairRow] = field(default_factory=list)           # the emiff.pairs rows
     duplicates: int = 0                                          # detections of a stamp seen before
     unknown: int = 0                                             # detections whose stamp is no pair's
+    notes: list[str] = field(default_factory=list)               # an unfinished file: what was recovered
 
 
 def pairs_table(path, pairs_from=None) -> list[PairRow]:
@@ -73,7 +76,7 @@ def read_recording(path, pairs_from=None) -> Recording:
     rows = pairs_table(path, pairs_from)
     ids = {r.vehicle_stamp_ns: r.vehicle_id for r in rows}
     rec, vdiag, seen = Recording([], pairs=rows), {}, set()
-    for m in iter_raw(path, [DETECTIONS, FEATURE, DIAGNOSTICS]):
+    for m in iter_raw(path, [DETECTIONS, FEATURE, DIAGNOSTICS], rec.notes):
         msg = deserialize_message(m.data, msg_class(m.type_name))
         if m.topic == DIAGNOSTICS:
             v, i = read_frame_diagnostics(msg, VEHICLE_NODE), read_frame_diagnostics(msg, INFRA_NODE)
@@ -83,7 +86,9 @@ def read_recording(path, pairs_from=None) -> Recording:
                 rec.infra_diag.append(i)
         elif m.topic == FEATURE:
             stamp = stamp_to_ns(msg.header.stamp)
-            rec.features.setdefault(stamp, (len(msg.data) - HEADER_SIZE - CRC_SIZE, len(exact_cdr(m.data, type(msg)))))
+            sig = TRAILER_SIZE if msg.format.endswith(SIGNED_SUFFIX) else 0    # a signature is not payload
+            rec.features.setdefault(stamp, (len(msg.data) - HEADER_SIZE - CRC_SIZE - sig,
+                                            len(exact_cdr(m.data, type(msg)))))
         else:
             boxes, scores, stamp = marker_array_to_boxes(msg)
             if stamp not in ids:
@@ -112,6 +117,8 @@ def mcap_to_results(mcap_path, out_dir, ab_from_features: bool = True, pairs_fro
         rec = read_recording(mcap_path, pairs_from)
     except McapIOError as e:
         raise RecordResultsError(str(e)) from None
+    for note in rec.notes:
+        print(f"emiff: {note}", file=sys.stderr, flush=True)
     if not rec.frames:
         raise RecordResultsError(f"{mcap_path}: no {DETECTIONS} message with a known frame stamp "
                                  f"({rec.unknown} with unknown stamps)")

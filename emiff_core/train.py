@@ -236,8 +236,8 @@ def apply_recipe_defaults(args) -> None:
         args.batch_size = 2 if paper else 1
     if args.val_every is None:
         args.val_every = 1 if paper else 0
-    if args.batch_size < 1 or args.val_every < 0:
-        raise ValueError(f"--batch-size {args.batch_size} must be >= 1 and --val-every {args.val_every} >= 0")
+    if args.val_every < 0:
+        raise ValueError(f"--val-every {args.val_every}: expected an integer >= 0 (0 = never)")
 
 
 def load_backbones(model: nn.Module, path: str) -> int:
@@ -443,6 +443,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from emiff_core.checkpoint import CheckpointError
     from emiff_core.data.errors import DatasetError
+    try:
+        apply_recipe_defaults(args)      # --batch-size / --val-every left unset: the preset's recipe
+    except ValueError as e:
+        print(f"emiff train: {e}", file=sys.stderr)
+        return 2
     for name, value in (("--epochs", args.epochs), ("--batch-size", args.batch_size), ("--repeat", args.repeat)):
         if value < 1:   # 0 epochs would exit 0 with nothing written; batch size 0 a DataLoader traceback
             print(f"emiff train: {name} {value}: expected an integer >= 1", file=sys.stderr)

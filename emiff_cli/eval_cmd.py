@@ -71,21 +71,31 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _load_models(args) -> list:
+    """--checkpoint / --late-fusion: the detector(s), built and loaded (weights checked against the config)."""
+    cks = ([args.checkpoint] if args.checkpoint is not None else []) + list(args.late_fusion or [])
+    if not cks:
+        return []
+    from emiff_core.device import pick_device
+    from emiff_core.infer import load_model
+    device = pick_device(args.device)
+    wire = args.wire if args.checkpoint is not None else None
+    return [load_model(ck, device, wire, args.fast, args.bf16) for ck in cks]
+
+
 def _run_models(args, pairs, out: Path) -> Path:
     """--checkpoint / --late-fusion: run on `pairs` (the split, VIC-Async-k if asked), write OUT; -> OUT."""
     from emiff_core.device import pick_device
-    from emiff_core.infer import load_model
     from emiff_core.validate import pairing_manifest, predict_pairs
     device = pick_device(args.device)
     kw = dict(pose_noise_m=args.pose_noise_m, seed=args.seed, progress=not args.no_progress)
     out.mkdir(parents=True, exist_ok=True)
     (out / "pairing.json").write_text(json.dumps(pairing_manifest(pairs), indent=1))
     if args.checkpoint is not None:
-        model = load_model(args.checkpoint, device, args.wire, args.fast, args.bf16)
-        predict_pairs(model, pairs, device, no_infra=args.no_infra, out_dir=out, **kw)
+        predict_pairs(args.models[0], pairs, device, no_infra=args.no_infra, out_dir=out, **kw)
         return out
     from emiff_core.late_fusion import predict_late_fusion
-    veh, inf = (load_model(ck, device, None, args.fast, args.bf16) for ck in args.late_fusion)
+    veh, inf = args.models
     predict_late_fusion(veh, inf, pairs, device, out_dir=out, **kw)
     return out
 
@@ -142,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.pose_noise_m < 0 or not math.isfinite(args.pose_noise_m):
             raise _Exit(f"emiff eval: --pose-noise-m {args.pose_noise_m}: expected a finite sigma >= 0 (metres)", 2)
+        args.models = _load_models(args)   # a bad checkpoint fails in one line before the split is read
         pairs = load_pairs(args.data, args.split, split_file=args.split_file, async_k=args.async_k)
         if not pairs:
             raise _Exit(f"emiff eval: split {args.split!r} of {args.data} has no frames")

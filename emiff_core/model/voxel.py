@@ -90,7 +90,7 @@ def project_centers(points: Tensor, view: ViewBatch) -> tuple[Tensor, Tensor, Te
 
 def sampling_grid(view: ViewBatch, cfg: ModelConfig, dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
     """Every voxel centre's grid_sample coordinate in this view, (B, 1, N, 2) in [-1, 1] for the padded image
-    (§6 step 4), and its depth (B, N). Always in `dtype` (float32 or float64), autocast off: in bf16 the
+    (normalised by the padded size), and its depth (B, N). Always in `dtype` (float32 or float64), autocast off: in bf16 the
     projection would put pixels several px off."""
     with full_precision(view.K.device):
         H_pad, W_pad = view.pad_hw

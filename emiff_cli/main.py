@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "checkpoint": ("emiff_cli.checkpoint_cmd", "export a training checkpoint for shipping, or show one"),
     "train": ("emiff_core.train", "train a preset/variant on a DAIR-V2X-C folder"),
     "eval": ("emiff_cli.eval_cmd", "score a checkpoint, result JSONs or a recording with the DAIR-V2X protocol"),
+    "link": ("emiff_cli.link", "infrastructure and vehicle on two hosts (network namespaces) over a rate-limited link"),
     "demo": ("emiff_cli.demo", "the one-command demo: sample, convert, both nodes, replay, summary"),
 }
 

@@ -13,6 +13,10 @@ as --readers TOPIC=N asks, e.g. a node and a recorder on one topic), so no frame
 node's detections), counting timeouts; the clock is paused while waiting. The wait starts once that vehicle
 frame is out (the image's camera_info and poses too; the whole pair for converter files), since a responder
 needs all of them.
+--start-at WALL_NS sends the first message at that wall-clock time (time.time_ns()), so two replays on two
+hosts (`emiff link`: one per side) play in step; with --shift-stamps every header.stamp moves by the same
+amount (WALL_NS - the first log time), so stamps are wall-clock times on both sides and receivers on the
+other host measure latency against them, while messages of one frame keep equal stamps.
 """
 from __future__ import annotations
 
@@ -47,6 +51,8 @@ class PlayOptions:
     topics: list[str] | None = None
     restamp: bool = False
     min_readers: dict[str, int] = field(default_factory=dict)   # topic -> readers to wait for (else 1)
+    start_at_ns: int | None = None      # wall clock (time.time_ns) of the first message
+    shift_stamps: bool = False          # header.stamp += start_at_ns - first log time (needs start_at_ns)
     qos: dict[str, str] = field(default_factory=dict)   # topic ('' = every topic) -> profile name (QOS_CHOICES)
     namespace: str = ""
     pose_rate_hz: float | None = None
@@ -67,6 +73,12 @@ class PlayStats:
         return (f"replay summary: messages={sum(self.published.values())} vehicle_frames={self.vehicle_frames} "
                 f"passes={self.passes} lock_waits={self.lock_waits} lock_timeouts={self.lock_timeouts} "
                 f"lock_stale={self.lock_stale} elapsed_s={self.elapsed_s:.2f}")
+
+
+def cdr_stamp_ns(data: bytes) -> int:
+    """header.stamp of a CDR message whose first field is a std_msgs/Header (layout as in restamp_cdr)."""
+    order = "little" if data[1] & 1 else "big"
+    return int.from_bytes(data[4:8], order, signed=True) * 1_000_000_000 + int.from_bytes(data[8:12], order)
 
 
 def restamp_cdr(data: bytes, stamp_ns: int) -> bytes:
@@ -168,6 +180,8 @@ class Player:
         self.pubs = {t: node.create_publisher(msg_class(types[t]), opts.namespace + t, self.qos[t]) for t in self.topics}
         self.poses = self._resampled_poses()
         self.restampers = {t: _Restamper(types[t]) for t in self.topics} if opts.restamp else {}
+        self.header_first = {t: _Restamper(types[t]).header_first for t in self.topics} if opts.shift_stamps else {}
+        self.shift_ns = 0   # set in run(): start_at_ns - first log time, with --shift-stamps
         self.clock_pub = None
         if opts.clock:
             from rosgraph_msgs.msg import Clock
@@ -265,6 +279,9 @@ class Player:
         start_ns = self.summary.start_ns + int(self.opts.start_s * 1e9)
         pass_span = self._pass_span_ns(start_ns)
         t0_wall = time.monotonic_ns()
+        if self.opts.start_at_ns is not None:   # the same instant for every replay given this WALL_NS
+            t0_wall += self.opts.start_at_ns - time.time_ns()
+            self.shift_ns = self.opts.start_at_ns - start_ns if self.opts.shift_stamps else 0
         while not self.stop.is_set() and not self._limit_reached():
             offset = self.stats.passes * pass_span  # log-time offset of this pass
             t0_wall = self._play_pass(start_ns, offset, t0_wall)
@@ -357,6 +374,9 @@ class Player:
         data, stamp = msg.data, msg.log_time_ns
         if self.opts.restamp:  # publish wall time: receivers measure latency against it
             data, stamp = self.restampers[msg.topic](data)
+        elif self.shift_ns and self.header_first[msg.topic]:
+            stamp = cdr_stamp_ns(data) + self.shift_ns
+            data = restamp_cdr(data, stamp)
         self.pubs[msg.topic].publish(data)
         self.stats.published[msg.topic] += 1
         return stamp

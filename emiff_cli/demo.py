@@ -83,7 +83,7 @@ def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) ->
     from replay.convert import GT_BOXES, TOPIC_TYPES
     py, env = sys.executable, ros_env()
     # both nodes share this host's cores: half each (1 on 2 cores), so their thread teams never oversubscribe
-    # the cores (docs/realtime.md: 2 threads each were 2.4-6x slower than 1 each on a busy 2-core host).
+    # the cores (docs/realtime.md: 2 threads each were 2.6-6.4x slower than 1 each on a busy 2-core host).
     # lock-step: every frame must arrive, so the nodes read the replay RELIABLE (their default, best_effort,
     # is for camera drivers that publish with the sensor-data QoS)
     threads = max(1, cores_available() // 2)

@@ -51,6 +51,10 @@ class DemoError(Exception):
     """A step that failed; one line saying which and where its log is."""
 
 
+class CheckpointUsage(DemoError):
+    """--checkpoint / --preset that cannot work: exit 2 before any process starts."""
+
+
 def ensure_data(data: Path | None) -> Path:
     """The DAIR-V2X-C root: given, or the synthetic demo set in the cache (generated once)."""
     if data is not None:
@@ -70,9 +74,9 @@ def check_checkpoint(checkpoint: str, preset: str):
     try:
         cfg, _, _ = load_checkpoint(checkpoint or None)
     except CheckpointError as e:
-        raise DemoError(f"--checkpoint: {e}") from None
+        raise CheckpointUsage(f"--checkpoint: {e}") from None
     if preset and preset != cfg.preset:
-        raise DemoError(f"--preset {preset!r} does not match the checkpoint's preset {cfg.preset!r}")
+        raise CheckpointUsage(f"--preset {preset!r} does not match the checkpoint's preset {cfg.preset!r}")
     return cfg
 
 
@@ -146,7 +150,9 @@ def summarize(mcap: Path, pairs, results_dir: Path) -> tuple[dict, object]:
                 for k in ("decode_ms", "prepare_ms", "model_ms", "encode_ms", "frame_ms")})
     feats = list(rec.features.values())
     res, _, _, _ = score(pairs, read_results(mcap_to_results(mcap, results_dir)), "dair")
-    return {"frames": len(rec.frames), "fused": fused, "vehicle_only": len(rec.frames) - fused,
+    diags = [f.diag for f in rec.frames if f.diag is not None]
+    counted = {k: diags[-1].count(k) if diags else 0 for k in ("frames_dropped", "frames_failed", "bad_features")}
+    return {"frames": len(rec.frames), "fused": fused, "vehicle_only": len(rec.frames) - fused, **counted,
             "feature_payload_bytes": float(np.mean([f[0] for f in feats])) if feats else 0.0,
             "feature_message_bytes": float(np.mean([f[1] for f in feats])) if feats else 0.0,
             "boxes_per_frame": float(np.mean([len(f.boxes) for f in rec.frames])) if rec.frames else 0.0,
@@ -176,6 +182,8 @@ def draw_frames(rec, pairs, cfg, out: Path) -> Path:
 def print_summary(s: dict) -> None:
     print(f"frames {s['frames']}: fused {s['fused']}, vehicle-only {s['vehicle_only']}; "
           f"{s['boxes_per_frame']:.1f} boxes per frame")
+    print(f"dropped frames {s['frames_dropped']} (incomplete, overload or lost: /diagnostics frames_dropped), "
+          f"failed frames {s['frames_failed']}, bad features {s['bad_features']}")
     print(f"feature: {s['feature_payload_bytes']:.0f} B tensor payload, {s['feature_message_bytes']:.0f} B per "
           f"serialized message")
     print(f"AP_3D@0.5 {s['ap_3d_0.5']:.2f}  AP_BEV@0.5 {s['ap_bev_0.5']:.2f}  (DAIR-V2X protocol, overall)")
@@ -190,6 +198,13 @@ def run(a) -> dict:
     from emiff_cli.launch import Launcher, exit_status
     from emiff_core.data import load_pairs
     from replay.convert import convert
+    from msg_codec.shm_clean import clean_dead_segments
+    n_files, n_bytes = clean_dead_segments()   # what processes killed earlier left in /dev/shm
+    if n_files:
+        print(f"emiff demo: removed {n_files} shared-memory files of dead processes ({n_bytes / 1e6:.0f} MB)",
+              file=sys.stderr)
+    from replay.out_path import check_output_dir
+    check_output_dir(a.out, datasets=[a.data] if a.data is not None else [])
     out = a.out.resolve()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -232,6 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("emiff demo: interrupted; every process was stopped", file=sys.stderr)
         return 130
+    except CheckpointUsage as e:
+        print(f"emiff demo: {e}", file=sys.stderr)
+        return 2
     except (DemoError, DatasetError, McapIOError, ValueError, OSError) as e:
         print(f"emiff demo: {e}", file=sys.stderr)
         return 1

@@ -26,7 +26,12 @@ def load_model(checkpoint, device: torch.device, wire: str | None = None, fast: 
     fast): the conv-heavy modules in bf16, not exact (emiff_core/model/bf16.py)."""
     cfg, state, _ = load_checkpoint(checkpoint)
     model = EmiffDetector(cfg, wire=wire)
-    model.load_state_dict(state)
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as e:   # missing / unexpected / mis-shaped tensors
+        from emiff_core.checkpoint import CheckpointError
+        raise CheckpointError(f"{checkpoint or 'shipped checkpoint'}: weights do not fit the config "
+                              f"({' '.join(str(e).split())[:300]})") from None
     model = model.to(device).eval()
     if fast:
         from emiff_core.model.accelerate import FastOptions, accelerate

@@ -26,6 +26,7 @@ from msg_codec.feature_frame import frame_to_msg
 from msg_codec.params import Param, ParamError, at_least, declare, watch
 from msg_codec.qos import DIAGNOSTICS, FEATURE, SENSOR_QOS
 from msg_codec.quantize import WireSetting
+from msg_codec.rate_log import RateLimitedLog
 
 NAME = "emiff_infra_node"
 TOPICS = {"image": "infrastructure/camera/image/compressed", "info": "infrastructure/camera/camera_info",
@@ -42,6 +43,8 @@ PARAMS = (
     Param("sensor_qos", "best_effort", "camera and pose subscriptions: best_effort matches every publisher",
           choices=tuple(SENSOR_QOS)),
     Param("frame_id", "infrastructure_camera", "frame of the feature message (the roadside camera)"),
+    Param("sign_key", "", "'' = unsigned frames; a private key file of `emiff keygen`: every frame signed "
+          "(Ed25519, docs/reliability.md)"),
 )
 
 
@@ -57,6 +60,9 @@ class InfraNode(Node):
         self.wire_params = {"wire": p["wire"], "zstd": p["zstd"]}
         self.wire = core.parse_wire(p["wire"], p["zstd"])
         self.frame_id = p["frame_id"]
+        self.signer = core.load_signer(p["sign_key"])
+        self.errors = RateLimitedLog(self.get_logger().error)     # 10 lines at once, then one per second
+        self.frames_failed = 0
         # loaded, warmed up and run on this thread, the executor's only one (emiff_core/model_thread.py: why)
         self.cfg, self.model = core.load_model(p["checkpoint"], p["preset"], p["device"], fast=p["fast"],
                                                warm=True, bf16=p["bf16"])
@@ -76,7 +82,7 @@ class InfraNode(Node):
             self.create_subscription(cls, TOPICS[key], lambda msg, cb=cb: self._timed(cb, msg), sensor)
         watch(self, PARAMS, self.apply_param)
         self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} wire {self.wire.format} "
-                               f"on {p['device']} (fast {p['fast']}, bf16 {p['bf16']}, {self.threads} threads), "
+                               f"({'signed' if self.signer else 'unsigned'}) on {p['device']} (fast {p['fast']}, bf16 {p['bf16']}, {self.threads} threads), "
                                f"sensor_qos {p['sensor_qos']}; "
                                f"{self.resolve_topic_name(TOPICS['image'])} -> {self.resolve_topic_name(TOPICS['feature'])}")
 
@@ -89,8 +95,10 @@ class InfraNode(Node):
         t0 = time.perf_counter()
         try:
             ran = cb(msg, t0)
-        except CodecError as e:  # a malformed camera_info or pose: one line, the node stays up
-            self.get_logger().error(f"{type(msg).__name__} at stamp {stamp_to_ns(msg.header.stamp)} dropped: {e}")
+        except Exception as e:  # noqa: BLE001 - any failure on one input costs that input, never the process
+            self.frames_failed += 1
+            self.errors("input", f"{type(msg).__name__} at stamp {stamp_to_ns(msg.header.stamp)} dropped "
+                                 f"({self.frames_failed} failed so far): {type(e).__name__}: {e}")
             ran = False
         if not ran:
             self.io_s += time.perf_counter() - t0
@@ -118,12 +126,18 @@ class InfraNode(Node):
             inp = core.InfraInput(bytes(msg.data), self.info[0], self.info[1], T_world_cam, stamp)
             out = core.run_infra(self.cfg, self.model, inp, self.seq, self.wire)
         except (CodecError, ValueError) as e:  # a bad image: skip the frame, stay up
-            self.get_logger().error(f"frame at stamp {stamp} skipped: {type(e).__name__}: {e}")
+            self.frames_failed += 1
+            self.errors("frame", f"frame at stamp {stamp} skipped ({self.frames_failed} failed so far): "
+                                 f"{type(e).__name__}: {e}")
             return True
-        self.pub.publish(frame_to_msg(out.frame, stamp, self.frame_id, self.wire.format))
+        data, fmt = out.frame, self.wire.format
+        if self.signer is not None:
+            data, fmt = self.signer.sign(data, fmt)
+        self.pub.publish(frame_to_msg(data, stamp, self.frame_id, fmt))
         self.seq += 1
         self.model_s += out.model_ms / 1e3
-        values = {**out.timings_ms, "payload_bytes": out.payload_bytes, "frame_bytes": len(out.frame),
+        values = {**out.timings_ms, "payload_bytes": out.payload_bytes, "frame_bytes": len(data),
+                  "signature_bytes": len(data) - len(out.frame), "frames_failed": self.frames_failed,
                   "seq": self.seq - 1, "skipped": self.skipped, "frame_ms": 1e3 * (time.perf_counter() - t0),
                   "busy_s": self.busy_s, "model_s": self.model_s, "io_s": self.io_s}
         t_diag = time.perf_counter()

@@ -47,13 +47,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _options(a: argparse.Namespace) -> PlayOptions:
-    for name, value, ok in (("--rate", a.rate, a.rate > 0), ("--start", a.start, a.start >= 0),
+    for name, value, ok in (("--rate", a.rate, 1e-6 <= a.rate <= 1e9), ("--start", a.start, 0 <= a.start <= 1e9),
                             ("--limit", a.limit, a.limit is None or a.limit > 0),
                             ("--lock-timeout", a.lock_timeout, a.lock_timeout > 0),
                             ("--wait-subscribers", a.wait_subscribers, a.wait_subscribers >= 0),
                             ("--start-at", a.start_at, a.start_at is None or a.start_at > 0)):
         if not ok:
-            raise ValueError(f"{name} {value}: expected a positive number")
+            raise ValueError(f"{name} {value}: expected a positive number (--rate in [1e-6, 1e9], --start at most 1e9 s)")
     if a.shift_stamps and (a.start_at is None or a.restamp):
         raise ValueError("--shift-stamps needs --start-at WALL_NS and excludes --restamp")
     if a.pose_rate is not None and (a.pose_rate <= 0 or a.restamp):

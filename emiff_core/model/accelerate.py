@@ -125,7 +125,7 @@ def _trace(module: nn.Module, flat: list[Tensor]):
 
 # which children of each half are traced
 _JIT = {"InfraHalf": None,                                          # None: the whole half
-        "VehicleHalf": ("backbone", "neck", "decoder", "neck3d")}
+        "VehicleHalf": ("backbone", "neck", "decoder", "neck3d", "neck3d_i")}   # neck3d_i: EMIFF_BEV
 
 
 def accelerate(half: nn.Module, opts: FastOptions = FastOptions()) -> nn.Module:
@@ -138,7 +138,7 @@ def accelerate(half: nn.Module, opts: FastOptions = FastOptions()) -> nn.Module:
         fold_bn(half)
     if opts.channels_last:
         for name, child in half.named_children():
-            if name == "neck3d":
+            if name in ("neck3d", "neck3d_i"):
                 use_channels_last(child, 3)
             elif name in ("backbone", "neck", "encoder", "decoder", "mfc_v", "mfc_i", "ms_block"):
                 use_channels_last(child, 2)

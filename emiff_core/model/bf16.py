@@ -16,7 +16,7 @@ import copy
 import torch
 from torch import Tensor, nn
 
-BF16_MODULES = ("backbone", "neck", "neck3d")
+BF16_MODULES = ("backbone", "neck", "neck3d", "neck3d_i")
 
 
 def bf16_conv3d_is_wrong(conv: nn.Conv3d, x_shape) -> bool:

@@ -110,8 +110,10 @@ class VehicleHalf(nn.Module):
             return self.fuse_bev(f_veh, view_v, f_inf, view_i, infra_valid)
         if (f_veh is not None and f_inf is not None and not self.cfg.mask_aware_fusion
                 and f_veh.shape == f_inf.shape):   # both views in one grid_sample, the same values (voxel.py)
-            keep = self._valid(infra_valid, f_inf.shape[0], f_inf.device)
-            return sample_mean([f_veh, f_inf], [view_v, view_i], self.cfg, 2, None if keep.all() else keep)
+            keep = None                            # every infra view used: no multiply (and no .item(): meta ok)
+            if infra_valid is not None or (self.training and self.cfg.infra_dropout > 0):
+                keep = self._valid(infra_valid, f_inf.shape[0], f_inf.device)
+            return sample_mean([f_veh, f_inf], [view_v, view_i], self.cfg, 2, keep)
         vols, masks = [], []
         if f_veh is not None:
             vol, mask = sample_view(f_veh, view_v, self.cfg)         # (B, C, X, Y, Z), (B, 1, X, Y, Z)

@@ -107,3 +107,19 @@ def test_traced_module_is_made_once_per_input_shape():
 def test_accelerate_rejects_other_modules():
     with pytest.raises(ValueError, match="InfraHalf or a VehicleHalf"):
         accelerate(nn.Linear(2, 2))
+
+
+@pytest.mark.parametrize("variant", ["emiff_b", "emiff_bev"])
+def test_other_variants_fast_equals_eager(variant):
+    """EMIFF_B (no MCA/CCM/FC) and EMIFF_BEV (a second 3D neck, neck3d_i, also accelerated)."""
+    torch.manual_seed(5)
+    m = EmiffDetector(resolve("tiny", variant)).eval()
+    random_bn_stats(m, 5)
+    b = example_batch(m.cfg, 1, seed=6)
+    with torch.no_grad():
+        f_T = m.infra(b.inf_img)
+        ref = m.vehicle(b.veh_img, b.veh, f_T, b.inf)
+        fi, fv = accelerate(m.infra), accelerate(m.vehicle)
+        for _ in range(2):
+            f_fast, out = fi(b.inf_img), fv(b.veh_img, b.veh, f_T, b.inf)
+    assert float((f_fast - f_T).abs().max()) < TOL and max_diff(out, ref) < TOL

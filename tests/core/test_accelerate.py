@@ -122,4 +122,5 @@ def test_other_variants_fast_equals_eager(variant):
         fi, fv = accelerate(m.infra), accelerate(m.vehicle)
         for _ in range(2):
             f_fast, out = fi(b.inf_img), fv(b.veh_img, b.veh, f_T, b.inf)
-    assert float((f_fast - f_T).abs().max()) < TOL and max_diff(out, ref) < TOL
+    # EMIFF_B sends P2 itself (values in the tens): f_T within float32 rounding, relative; head maps within 1e-4
+    assert float((f_fast - f_T).abs().max() / f_T.abs().max()) < 1e-5 and max_diff(out, ref) < TOL

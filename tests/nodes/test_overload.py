@@ -26,7 +26,8 @@ def publish_at(bus: Bus, msgs: list, stamp_ns: int) -> None:
 
 def test_every_frame_of_a_burst_is_answered_or_counted(ros_domain, tiny_set, tmp_path):
     log = tmp_path / "vehicle.log"
-    vehicle = start_node("vehicle", ros_domain, log, {"checkpoint": str(tiny_set.checkpoint), "wait_ms": 0.0})
+    vehicle = start_node("vehicle", ros_domain, log, {"checkpoint": str(tiny_set.checkpoint), "wait_ms": 0.0,
+                                                      "sensor_qos": "reliable"})
     bus = Bus(ros_domain, tiny_set.mcap)
     msgs = frame_msgs(bus)
     base = 1_700_000_000 * 10**9
@@ -53,5 +54,5 @@ def test_every_frame_of_a_burst_is_answered_or_counted(ros_domain, tiny_set, tmp
     assert rc == 0
     dropped = int(diag["frames_dropped"])
     assert answered + dropped == N, (answered, dropped, diag)
-    assert dropped == int(diag["dropped"]) + int(diag["frames_dropped_overload"]) + int(diag["frames_lost_dds"])
+    assert dropped == int(diag["frames_skipped"]) + int(diag["frames_dropped_overload"]) + int(diag["frames_lost_dds"])
     assert max(depths) <= 8, depths

@@ -78,7 +78,8 @@ def pair_inputs(bus: Bus, k: int):
     from emiff_vehicle_node.core import VehicleInput
     from msg_codec.camera import camera_info_arrays, camera_info_r, join_camera, pose_to_T
     from replay.mcap_io import msg_class
-    m = {r.topic: deserialize_message(r.data, msg_class(r.type_name)) for r in bus.pairs[k]}
+    m = {r.topic: deserialize_message(r.data, msg_class(r.type_name)) for r in bus.pairs[k]
+         if "/camera/" in r.topic or r.topic == "/vehicle/pose"}   # not /tf (tf2_msgs is not on PyPI)
     cam = {side: (m[f"/{side}/camera/camera_info"], pose_to_T(m[f"/{side}/camera/pose"]))
            for side in ("infrastructure", "vehicle")}
     T_cam = {side: join_camera(T, camera_info_r(info)) for side, (info, T) in cam.items()}   # as the nodes do

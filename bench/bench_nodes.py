@@ -80,7 +80,9 @@ def pair_inputs(bus: Bus, k: int):
     from emiff_vehicle_node.core import VehicleInput
     from msg_codec.camera import camera_info_arrays, camera_info_r, join_camera, pose_to_T
     from replay.mcap_io import msg_class
-    m = {r.topic: deserialize_message(r.data, msg_class(r.type_name)) for r in bus.pairs[k]}
+    m = {r.topic: deserialize_message(r.data, msg_class(r.type_name)) for r in bus.pairs[k]
+         if r.topic in (VEHICLE_IMAGE, VEHICLE_INFO, VEHICLE_CAM_POSE, VEHICLE_POSE, INFRA_IMAGE, INFRA_INFO,
+                        INFRA_CAM_POSE)}   # not /tf (tf2_msgs is not on PyPI)
     cam = {side: (m[info], pose_to_T(m[pose])) for side, info, pose in (("vehicle", VEHICLE_INFO, VEHICLE_CAM_POSE),
                                                                           ("infrastructure", INFRA_INFO, INFRA_CAM_POSE))}
     T_cam = {side: join_camera(T, camera_info_r(info)) for side, (info, T) in cam.items()}   # as the nodes do

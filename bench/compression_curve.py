@@ -39,7 +39,7 @@ def parse_point(text: str) -> tuple[int, int]:
 
 
 def train_point(a, ccr: int, scr: int, run: Path) -> None:
-    from emiff_core.train import main as train_main
+    from emiff_cli.train import main as train_main
     if (run / "trained.json").exists():
         return
     argv = ["--preset", a.preset, "--variant", a.variant, "--data", a.data, "--split", a.split, "--out", str(run),

@@ -18,7 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "topic": ("emiff_cli.topic_cmd", "topic list|hz|bw|echo (the ros2 command is not on PyPI)"),
     "model": ("emiff_cli.model_cmd", "print a preset's shapes, parameters, MACs and transmitted bytes"),
     "checkpoint": ("emiff_cli.checkpoint_cmd", "export a training checkpoint for shipping, or show one"),
-    "train": ("emiff_core.train", "train a preset/variant on a DAIR-V2X-C folder"),
+    "train": ("emiff_cli.train", "train a preset/variant on a DAIR-V2X-C folder"),
     "eval": ("emiff_cli.eval_cmd", "score a checkpoint, result JSONs or a recording with the DAIR-V2X protocol"),
     "keygen": ("emiff_cli.keygen", "an Ed25519 key pair for signed feature frames"),
     "link": ("emiff_cli.link", "infrastructure and vehicle on two hosts (network namespaces) over a rate-limited link"),

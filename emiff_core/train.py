@@ -11,11 +11,12 @@ augmentation keyed by (seed, epoch, index) in the dataset; the global RNGs resee
 the same loss curve as an uninterrupted one.
 
     emiff train --preset lite --data DAIR_ROOT --out runs/lite
-    python -m torch.distributed.run --nproc_per_node 4 -m emiff_core.train --preset paper --data DAIR_ROOT
+    python -m torch.distributed.run --nproc_per_node 4 -m emiff_cli.train --preset paper --data DAIR_ROOT
+
+The options are parsed in emiff_cli/train.py; `prepare(args)` takes its argparse namespace.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import math
@@ -27,6 +28,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -36,55 +38,11 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 from emiff_core.checkpoint import load_checkpoint, save_checkpoint
 from emiff_core.data.pipeline import PairDataset, make_collate
-from emiff_core.device import DEVICE_CHOICES, autocast, make_grad_scaler, pick_device, resolve_amp
-from emiff_core.model.config import PRESETS, VARIANTS, ModelConfig, parse_overrides, resolve
+from emiff_core.device import autocast, make_grad_scaler, pick_device, resolve_amp
+from emiff_core.model.config import ModelConfig, parse_overrides, resolve
 from emiff_core.train_loop import Progress, forward_loss, make_model, make_optimizer, milestones
 
 DEFAULT_EPOCHS = 12
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="emiff train", description="train EMIFF on a DAIR-V2X-C folder (§1 schedule)")
-    p.add_argument("--preset", choices=list(PRESETS), default="lite")
-    p.add_argument("--variant", choices=list(VARIANTS), default="emiff")
-    p.add_argument("--data", required=True, help="DAIR-V2X-C root (cooperative-vehicle-infrastructure/)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=JSON",
-                   help="override a ModelConfig field, value in JSON (e.g. --set infra_dropout=0 "
-                        "--set 'image_size=[240,135]'); unknown keys are rejected")
-    p.add_argument("--split", default="train")
-    p.add_argument("--split-file", default=None, help="cooperative-split-data.json (default: the reader's choice)")
-    p.add_argument("--limit", type=int, default=None, help="use only the first N pairs of the split")
-    p.add_argument("--out", default="runs/train")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
-    p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS)
-    p.add_argument("--repeat", type=int, default=3, help="passes over the split per epoch (RepeatDataset)")
-    p.add_argument("--batch-size", type=int, default=None,
-                   help="per process (default: 2 for the paper presets, as the official vimi_960x540_12e_bs2 run; else 1)")
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--backbone-lr-mult", type=float, default=0.1)
-    p.add_argument("--dcn-offset-lr-mult", type=float, default=1.0,
-                   help="lr multiplier of the DCN offset convs (1 as the official config; the lite recipe uses 0.1: "
-                        "from scratch, the vehicle side's offsets otherwise run off the feature map)")
-    p.add_argument("--clip", type=float, default=35.0, help="max L2 norm of the gradient")
-    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
-    p.add_argument("--device", choices=DEVICE_CHOICES, default="auto")
-    p.add_argument("--threads", type=int, default=None, help="CPU threads for torch (default: torch's choice)")
-    p.add_argument("--amp", action=argparse.BooleanOptionalAction, default=False,
-                   help="CUDA mixed precision (bf16, else fp16 + GradScaler); off by default: fp32 as the official run")
-    p.add_argument("--backbone-weights", default=None, metavar="FILE",
-                   help="torchvision-format ResNet state dict (e.g. ImageNet resnet50 .pth) loaded into every backbone "
-                        "(weights_only; the paper fine-tunes ImageNet weights)")
-    p.add_argument("--val-every", type=int, default=None,
-                   help="validate every N epochs and keep OUT/best.pt by val car AP_3D@0.5 (the official save_best); "
-                        "0 = never (default: 1 for the paper presets, else 0)")
-    p.add_argument("--val-split", default="val", help="split scored by --val-every (default val)")
-    p.add_argument("--val-limit", type=int, default=None, help="score only the first N pairs of the val split")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this global step (saves OUT/last.pt)")
-    p.add_argument("--wire", default=None, help="simulate the link in training: fp32, fp16, int8 ... (model2d)")
-    p.add_argument("--log-every", type=int, default=10, help="progress line every N steps when stderr is no tty")
-    return p
 
 
 # ---------------------------------------------------------------- distributed (nanoGPT style)
@@ -188,7 +146,7 @@ def resume_from(r: "Run") -> tuple[int, int, int]:
 @dataclass
 class Run:
     """Everything one training process holds (no state that changes per step)."""
-    args: argparse.Namespace
+    args: Any   # the argparse.Namespace of emiff_cli/train.py (its options, by attribute)
     cfg: ModelConfig
     ds: PairDataset
     model: nn.Module          # the bare model (checkpoints, loss, hashes)
@@ -437,37 +395,3 @@ def _save(r: Run, step: int, epoch: int, b: int) -> None:
     except OSError:
         shutil.copyfile(path, tmp)
     tmp.replace(r.out / "last.pt")
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    from emiff_core.errors import EmiffCoreError
-    from emiff_core.data.errors import DatasetError
-    try:
-        apply_recipe_defaults(args)      # --batch-size / --val-every left unset: the preset's recipe
-    except ValueError as e:
-        print(f"emiff train: {e}", file=sys.stderr)
-        return 2
-    for name, value in (("--epochs", args.epochs), ("--batch-size", args.batch_size), ("--repeat", args.repeat)):
-        if value is not None and value < 1:   # 0 epochs would exit 0 with nothing written; batch size 0 a
-            # DataLoader traceback (None: the preset's default)
-            print(f"emiff train: {name} {value}: expected an integer >= 1", file=sys.stderr)
-            return 2
-    threads = torch.get_num_threads()
-    try:
-        try:    # bad flags, config overrides, data folder or checkpoint to resume: one line
-            r, n_pairs, start = prepare(args)
-        except (ValueError, OSError, DatasetError) as e:
-            print(f"emiff train: {e}", file=sys.stderr)
-            return 1
-        try:    # a bad file met during the run; anything else is a bug and keeps its traceback
-            return run(r, n_pairs, start)
-        except (EmiffCoreError, OSError) as e:       # DatasetError, ImageError, CheckpointError, ...
-            print(f"emiff train: {e}", file=sys.stderr)
-            return 1
-    finally:
-        torch.set_num_threads(threads)  # main() is also called in-process (tests): leave the caller's setting
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,5 +1,4 @@
-"""Command-line code lives in emiff_cli: no library package parses arguments (docs/architecture.md#packages).
-The one exception is emiff_core/train.py, whose main stays there for `torchrun -m emiff_core.train`."""
+"""Command-line code lives in emiff_cli: no library package parses arguments (docs/architecture.md#packages)."""
 from __future__ import annotations
 
 import re
@@ -7,16 +6,15 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 LIBRARIES = ("emiff_core", "msg_codec", "ros_runtime", "replay", "emiff_infra_node", "emiff_vehicle_node")
-ALLOWED = {"emiff_core/train.py"}
 
 
 def test_only_emiff_cli_parses_arguments():
     parsing = sorted(str(f.relative_to(ROOT)) for pkg in LIBRARIES for f in (ROOT / pkg).rglob("*.py")
                      if re.search(r"^\s*(import argparse|from argparse import)", f.read_text(), re.M))
-    assert set(parsing) == ALLOWED, parsing
+    assert parsing == [], parsing
 
 
-def test_every_subcommand_module_is_in_emiff_cli_or_train():
+def test_every_subcommand_module_is_in_emiff_cli():
     from emiff_cli.main import SUBCOMMANDS
     outside = {name: mod for name, (mod, _) in SUBCOMMANDS.items() if not mod.startswith("emiff_cli.")}
-    assert outside == {"train": "emiff_core.train"}, outside
+    assert outside == {}, outside

@@ -15,7 +15,7 @@ import torch
 from emiff_core.checkpoint import load_checkpoint, save_checkpoint
 from emiff_core.infer import predict_split
 from emiff_core.model.config import resolve
-from emiff_core.train import main as train_main
+from emiff_cli.train import main as train_main
 from emiff_core.train import state_hash
 from emiff_core.train_loop import make_model, make_optimizer, milestones
 
@@ -95,7 +95,7 @@ def test_torchrun_two_ranks_end_with_identical_weights(data_root, tmp_path):
             "--epochs", "1", "--repeat", "1", "--device", "cpu", "--seed", "5", "--threads", "1", *SMALL]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                        "-m", "emiff_core.train", *args], env=env, capture_output=True, text=True, timeout=240)
+                        "-m", "emiff_cli.train", *args], env=env, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-3000:]
     # every rank hashes its weights at the end and rank 0 reports that they agree (train.check_ranks_agree)
     agree = [line for line in r.stderr.splitlines() if "ranks agree" in line]
@@ -167,7 +167,7 @@ def test_sigterm_saves_last_checkpoint_at_a_step(data_root, tmp_path):
     import signal
     import time
     out = tmp_path / "stop"
-    proc = subprocess.Popen([sys.executable, "-m", "emiff_core.train", *_args(data_root, out, "--epochs", "50")],
+    proc = subprocess.Popen([sys.executable, "-m", "emiff_cli.train", *_args(data_root, out, "--epochs", "50")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     metrics = out / "metrics.jsonl"
     deadline = time.monotonic() + 120

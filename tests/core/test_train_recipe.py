@@ -8,8 +8,8 @@ import torch
 
 from emiff_core.checkpoint import load_checkpoint
 from emiff_core.model.backbone import ResNet
-from emiff_core.train import apply_recipe_defaults, build_parser
-from emiff_core.train import main as train_main
+from emiff_cli.train import build_parser, main as train_main
+from emiff_core.train import apply_recipe_defaults
 
 SMALL = ["--set", "image_size=[128,72]", "--set", "train_scales=[[120,68],[136,76]]"]
 

@@ -1,4 +1,5 @@
-"""Synthetic DAIR-V2X-C scenes: `generate` in dataset.py (the command, `emiff sample OUT --pairs N --seed S`: emiff_cli/sample_cmd.py).
+"""Synthetic DAIR-V2X-C scenes: `generate` in dataset.py (the command `emiff sample OUT --pairs N --seed S`:
+emiff_cli/sample_cmd.py).
 
 scene.py (world, traffic via traffic.py, rigs, timing) -> render.py (+ ground.py) -> labels.py, pcd.py ->
 layout.py (the released file layout and schemas, spec/dair_v2x.md §1-§4).

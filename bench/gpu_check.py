@@ -142,7 +142,7 @@ def main() -> int:
     from emiff_core.data import load_pairs
     from emiff_core.model.config import resolve
     from emiff_core.model.detector import EmiffDetector
-    from replay.synthetic.cli import generate
+    from replay.synthetic.dataset import generate
     dev = torch.device(a.device)
     cfg = resolve(a.preset, score_thr=0.05)
     out: dict = {"device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu",

@@ -1,4 +1,4 @@
-"""Bytes per message and encode/decode time of the feature frame, per wire mode (ARCHITECTURE.md §3).
+"""Bytes per message and encode/decode time of the feature frame, per wire mode (docs/architecture.md#topics-frames-and-stamps).
 
     .venv/bin/python bench/bench_codec.py [--runs 300] [--seed 0]
 

@@ -7,7 +7,7 @@ paper preset's MACs per module (meta device, nothing computed). Prints markdown 
 Each top-level module of the two halves runs on its own, with the inputs it received in a full forward
 of a batch-1 frame (eval mode, no grad): one warm-up call, then the median of --repeats calls. Peak memory
 is the most CPU tensor memory allocated above the module's inputs while it runs (torch profiler memory
-timeline). `vehicle.fuse` is point sampling of both sides plus the fusion (§6), not a module of its own.
+timeline). `vehicle.fuse` is point sampling of both sides plus the fusion (docs/model.md#voxel-fusion), not a module of its own.
 A batch-2 training step (forward, loss, backward) and a batch-1 `predict` (with NMS) are timed at the end.
 Timings on a shared machine vary; run it alone for numbers to quote.
 

@@ -1,5 +1,5 @@
 """Pictures for the demo: a bird's-eye view per frame (GT and detections over the voxel range) and a strip
-of the two camera views with the boxes projected (K · E, ARCHITECTURE.md §3). opencv only.
+of the two camera views with the boxes projected (K · E, docs/architecture.md#topics-frames-and-stamps). opencv only.
 
 Boxes are (N, 7) in vehicle_lidar (emiff_core/geometry/boxes.py). In the BEV picture x (forward) points up
 and y (left) points left, as seen from above; the box's front edge (DAIR corners 0-1) is drawn thicker.

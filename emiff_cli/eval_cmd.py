@@ -66,7 +66,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="--checkpoint/--late-fusion: Gaussian x/y translation error (sigma, metres) on the infra pose")
     p.add_argument("--seed", type=int, default=0, help="seed of the pose noise (per frame)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    p.add_argument("--protocol", choices=PROTOCOLS, default="dair", help="dair (OpenDAIRV2X) or emiff (§5.9)")
+    p.add_argument("--protocol", choices=PROTOCOLS, default="dair", help="dair (OpenDAIRV2X) or emiff (docs/evaluation.md#emiffs-protocol)")
     p.add_argument("--json", action="store_true", help="print the result object as the last line")
     return p
 

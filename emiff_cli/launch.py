@@ -1,4 +1,4 @@
-"""Start several processes and stop them cleanly: the project's `ros2 launch` (spec/ros2_from_pypi.md §10).
+"""Start several processes and stop them cleanly: the project's `ros2 launch` (docs/architecture.md#starting-several-processes).
 
 Each process gets its own session (Popen start_new_session=True), so a terminal Ctrl-C reaches only this
 launcher, which then stops the children itself in a known order. SIGINT/SIGTERM/SIGHUP handlers only set a

@@ -19,7 +19,7 @@ from emiff_core.train import DEFAULT_EPOCHS, apply_recipe_defaults
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="emiff train", description="train EMIFF on a DAIR-V2X-C folder (§1 schedule)")
+    p = argparse.ArgumentParser(prog="emiff train", description="train EMIFF on a DAIR-V2X-C folder (docs/model.md#input-and-schedule schedule)")
     p.add_argument("--preset", choices=list(PRESETS), default="lite")
     p.add_argument("--variant", choices=list(VARIANTS), default="emiff")
     p.add_argument("--data", required=True, help="DAIR-V2X-C root (cooperative-vehicle-infrastructure/)")

@@ -1,6 +1,6 @@
 """Checkpoints: `torch.save` of plain tensors plus the resolved config dict; loaded with weights_only=True.
 
-Layout (ARCHITECTURE.md §4, STYLE.md "the checkpoint stores its config"):
+Layout (docs/architecture.md#files):
   {"format": "emiff-checkpoint", "version": 1, "config": ModelConfig.to_dict(), "model": state_dict,
    "storage": "fp32" | "fp16", "extra": {...}}
 `extra` holds what training needs to continue (optimizer, scheduler, step, RNG states, args) or nothing

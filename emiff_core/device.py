@@ -1,6 +1,6 @@
 """Device choice and mixed precision, in one place for training, inference and the nodes.
 
-The official config trains in fp32 (spec/emiff_model.md §1). Mixed precision is an option on CUDA:
+The official config trains in fp32 (docs/model.md#input-and-schedule). Mixed precision is an option on CUDA:
 bf16 where the GPU supports it (no loss scaling needed), else fp16 with a GradScaler.
 """
 from __future__ import annotations

@@ -1,10 +1,10 @@
-"""The DAIR-V2X VIC3D evaluation protocol (spec/dair_v2x.md §5), vectorised: frames in, AP tables out.
+"""The DAIR-V2X VIC3D evaluation protocol (docs/evaluation.md#the-protocol-step-by-step), vectorised: frames in, AP tables out.
 
 Per frame the caller gives GT corners in `vehicle_lidar`, DAIR `world_8_points` order (as the reader maps
-them, §5.1 step 3), and predictions as mmdet3d corners with labels and scores (a submission file, §2).
+them, docs/evaluation.md#ground-truth-per-frame step 3), and predictions as mmdet3d corners with labels and scores (a submission file, docs/evaluation.md#result-files).
 
 protocol "dair" (OpenDAIRV2X v2x/eval.py):
-  - range buckets Overall x∈[0,100], 0-30, 30-50, 50-100 with y∈[-39.68,39.68], z∈[-3,1) (§5.2, not
+  - range buckets Overall x∈[0,100], 0-30, 30-50, 50-100 with y∈[-39.68,39.68], z∈[-3,1) (docs/evaluation.md#range-buckets, not
     Euclidean); a box is kept when ANY of its 8 corners satisfies x0<=x<=x1, y0<=y<=y1, z0<=z<z1; applied to
     GT and to predictions; a box straddling a border counts in both buckets.
     The official GT filter runs in world coordinates against the transformed cuboid, RectFilter(T_vw(range)),
@@ -13,17 +13,17 @@ protocol "dair" (OpenDAIRV2X v2x/eval.py):
     map T_wv, so testing T_wv(world corners) against the axis-aligned cuboid in the vehicle frame gives the same
     answer (up to float rounding exactly at a border). tests/core/eval_reference.py does it the world way; the two
     agree in tests and in the bench.
-  - class: predictions with label == car_label (2, the car superclass of §5.3); GT are all car.
-  - IoU (§5.4): GT corners through perm_label, predictions through perm_pred (geometry/iou.py).
-  - matching (§5.5) per (frame, view, threshold, bucket): predictions sorted by score, descending, stable;
+  - class: predictions with label == car_label (2, the car superclass of docs/evaluation.md#classes-and-thresholds); GT are all car.
+  - IoU (docs/evaluation.md#iou): GT corners through perm_label, predictions through perm_pred (geometry/iou.py).
+  - matching (docs/evaluation.md#matching) per (frame, view, threshold, bucket): predictions sorted by score, descending, stable;
     for each GT in label order the remaining prediction with the highest IoU >= thr is its TP, ties going to
     the later (lower-scored) one; the leftovers are FP. Per frame the list is TPs in GT order, then FPs in
     score order.
-  - AP (§5.6): all frames' lists concatenated in frame order, stable-sorted by score; precision made
+  - AP (docs/evaluation.md#ap): all frames' lists concatenated in frame order, stable-sorted by score; precision made
     non-increasing from the right; AP = Σ over recall changes (recall[i+1]-recall[i])·precision[i+1], which
     drops the first prediction's recall step (the "first-step quirk": perfect predictions on n GT score
     (n-1)/n). float64 throughout.
-protocol "emiff" (§5.9, EMIFF's dair_vic_dataset.evaluate):
+protocol "emiff" (docs/evaluation.md#emiffs-protocol, EMIFF's dair_vic_dataset.evaluate):
   - GT corners are rebuilt as mmdet3d corners from the (x,y,z,l,w,h,yaw) box (roll/pitch dropped, as its
     KITTI conversion does) and go through perm_pred like the predictions.
   - Overall: GT kept when its BEV centre is strictly inside (0,100)x(-40,40), no z test; predictions are NOT
@@ -33,7 +33,7 @@ protocol "emiff" (§5.9, EMIFF's dair_vic_dataset.evaluate):
     car_label stays a parameter (default 2 for both protocols).
 
 Output: {"3d": {"0.5": {"overall", "0-30", "30-50", "50-100"}, "0.3": ..., "0.7": ...}, "bev": ...,
-"ab_bytes": mean ab_cost per frame (§5.7), "frames": N}; AP in percent as the official "%.2f" prints it, kept
+"ab_bytes": mean ab_cost per frame (docs/evaluation.md#ab-bytes-per-frame), "frames": N}; AP in percent as the official "%.2f" prints it, kept
 as float(f"{100*AP:.2f}"). num_gt = 0 gives NaN (the official gives NaN too when there are predictions, and an
 empty sum 0.00 when a bucket has neither GT nor predictions; NaN is reported for both here).
 """
@@ -47,14 +47,14 @@ from emiff_core.errors import EmiffCoreError
 from emiff_core.geometry.boxes import boxes_from_dair_corners, corners_mmdet3d
 from emiff_core.geometry.iou import PERM_DAIR, PERM_MMDET3D, paired_iou_corners
 
-THRESHOLDS = (0.3, 0.5, 0.7)                 # §5.3 iou_threshold_dict["car"]
+THRESHOLDS = (0.3, 0.5, 0.7)                 # docs/evaluation.md#classes-and-thresholds iou_threshold_dict["car"]
 VIEWS = ("3d", "bev")
 BUCKETS = (("overall", 0.0, 100.0), ("0-30", 0.0, 30.0), ("30-50", 30.0, 50.0), ("50-100", 50.0, 100.0))
-RANGE_Y_M = (-39.68, 39.68)                  # §5.2 --extended-range y and z of the benchmark scripts
+RANGE_Y_M = (-39.68, 39.68)                  # docs/evaluation.md#range-buckets --extended-range y and z of the benchmark scripts
 RANGE_Z_M = (-3.0, 1.0)
-EMIFF_BEV_RANGE_M = (0.0, -40.0, 100.0, 40.0)  # §5.9 ObjectRangeFilter (x0, y0, x1, y1), strict
+EMIFF_BEV_RANGE_M = (0.0, -40.0, 100.0, 40.0)  # docs/evaluation.md#emiffs-protocol ObjectRangeFilter (x0, y0, x1, y1), strict
 PROTOCOLS = ("dair", "emiff")
-CAR_LABEL = 2                                # §5.3 superclass 2 = car
+CAR_LABEL = 2                                # docs/evaluation.md#classes-and-thresholds superclass 2 = car
 _CHUNK_CELLS = 2_000_000                     # frames x GT x predictions per matching step
 
 
@@ -63,7 +63,7 @@ class EvalError(EmiffCoreError):
 
 
 def bucket_masks(corners: np.ndarray) -> np.ndarray:
-    """(N, 8, 3) vehicle-frame corners -> (R, N) kept per bucket by §5.2: ANY corner with x0<=x<=x1,
+    """(N, 8, 3) vehicle-frame corners -> (R, N) kept per bucket by docs/evaluation.md#range-buckets: ANY corner with x0<=x<=x1,
     y0<=y<=y1, z0<=z<z1 (point_in_box: bottom face inclusive, top face exclusive, sides inclusive)."""
     x, y, z = corners[None, ..., 0], corners[None, ..., 1], corners[None, ..., 2]   # (1, N, 8)
     x0 = np.array([b[1] for b in BUCKETS])[:, None, None]
@@ -105,15 +105,15 @@ def _prepare(gt_corners, pred_corners, pred_labels, pred_scores, ab_cost, protoc
                         "expected equal counts")
     if not np.isfinite(float(ab_cost)):
         raise EvalError(f"{where}: ab_cost must be finite, got {ab_cost!r}")
-    keep = labels == car_label                                               # §5.3 superclass filter
+    keep = labels == car_label                                               # docs/evaluation.md#classes-and-thresholds superclass filter
     pred, scores = pred[keep], scores[keep]
-    order = np.argsort(-scores, kind="stable")                               # §5.5 stable, descending
+    order = np.argsort(-scores, kind="stable")                               # docs/evaluation.md#matching stable, descending
     pred, scores = pred[order], scores[order]
     pred_in = bucket_masks(pred)                                             # (R, P)
     if protocol == "dair":
         gt_in = bucket_masks(gt)                                             # (R, G)
         gt_canon = gt[:, list(PERM_DAIR)]
-    else:   # "emiff": GT rebuilt as mmdet3d corners, centre filter, predictions unfiltered overall (§5.9)
+    else:   # "emiff": GT rebuilt as mmdet3d corners, centre filter, predictions unfiltered overall (docs/evaluation.md#emiffs-protocol)
         boxes = boxes_from_dair_corners(gt)                                  # (G, 7)
         gt_m = corners_mmdet3d(boxes)
         bx0, by0, bx1, by1 = EMIFF_BEV_RANGE_M
@@ -126,7 +126,7 @@ def _prepare(gt_corners, pred_corners, pred_labels, pred_scores, ab_cost, protoc
 
 
 def compute_ap(tp_sorted: np.ndarray, num_gt: int) -> float:
-    """§5.6 on a score-sorted TP flag list: all-point area without a (0, 0) sentinel. NaN when num_gt == 0."""
+    """docs/evaluation.md#ap on a score-sorted TP flag list: all-point area without a (0, 0) sentinel. NaN when num_gt == 0."""
     if num_gt == 0:
         return float("nan")
     num_tp = np.cumsum(tp_sorted, dtype=np.float64)                          # (n,)
@@ -172,7 +172,7 @@ def _chunk_iou(gt: np.ndarray, pred: np.ndarray, gt_ok: np.ndarray, pred_ok: np.
 
 
 def _greedy(iou: np.ndarray, gt_in: np.ndarray, pred_in: np.ndarray) -> np.ndarray:
-    """§5.5 for a chunk at once: (2, F, G, P) IoU, (R, F, G), (R, F, P) bucket masks -> (2, R, T, F, P) GT rank
+    """docs/evaluation.md#matching for a chunk at once: (2, F, G, P) IoU, (R, F, G), (R, F, P) bucket masks -> (2, R, T, F, P) GT rank
     of the TP each prediction became, -1 for an FP; vectorised over (view, bucket, threshold, frame).
 
     Only pairs with IoU >= the lowest threshold can match, so each GT keeps its K candidate predictions
@@ -283,7 +283,7 @@ class Evaluator:
         for (v, r, t), lst in lists.items():
             cat = [np.concatenate(x) if x else np.zeros(0) for x in (lst.score, lst.frame, lst.group, lst.order, lst.tp)]
             score, frame, group, order, tp = cat
-            # §5.6: frame lists concatenated in dataset order, then a stable sort by descending score
+            # docs/evaluation.md#ap: frame lists concatenated in dataset order, then a stable sort by descending score
             idx = np.lexsort((order, group, frame, -score))
             out[VIEWS[v], THRESHOLDS[t], BUCKETS[r][0]] = compute_ap(tp[idx].astype(bool), counts[BUCKETS[r][0]])
         self._raw = (len(self._frames), out)

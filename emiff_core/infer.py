@@ -1,8 +1,8 @@
 """Offline inference on a split: checkpoint -> one DAIR-V2X result JSON per vehicle frame.
 
-Test pipeline (spec/emiff_model.md §1: resize to image_size, no flip), the model as trained (InfraHalf ->
+Test pipeline (docs/model.md#input-and-schedule: resize to image_size, no flip), the model as trained (InfraHalf ->
 simulated wire -> VehicleHalf), boxes after rotated NMS. `ab_cost` is what crosses the link per frame:
-the f_T tensor in the wire dtype plus its int8 scales (32,640 B fp32 for the paper preset, §3); 0 when
+the f_T tensor in the wire dtype plus its int8 scales (32,640 B fp32 for the paper preset, docs/model.md#fc-feature-compressor); 0 when
 no infrastructure feature is used (veh_only, or --no-infra: the vehicle-only fallback of a fused model).
 
     emiff eval --checkpoint ck.pt --data ROOT --split val --out results/   (emiff_cli/eval_cmd.py)

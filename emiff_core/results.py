@@ -1,12 +1,12 @@
-"""Result files: one JSON per vehicle frame in the DAIR-V2X submission format (spec/dair_v2x.md §2,
-docs/eva_transmission_cost.md; ARCHITECTURE.md §4), named `{vehicle_id}.json`:
+"""Result files: one JSON per vehicle frame in the DAIR-V2X submission format (docs/evaluation.md#result-files;
+https://github.com/AIR-THU/DAIR-V2X/blob/main/docs/eva_transmission_cost.md), named `{vehicle_id}.json`:
 
     {"boxes_3d": N x 8 x [x, y, z]  mmdet3d corner order, vehicle_lidar, metres,
-     "labels_3d": [2, ...]          2 = the car superclass (§5.3),
+     "labels_3d": [2, ...]          2 = the car superclass (docs/evaluation.md#classes-and-thresholds),
      "scores_3d": [...],
-     "ab_cost": bytes sent for this frame (§5.7)}
+     "ab_cost": bytes sent for this frame (docs/evaluation.md#ab-bytes-per-frame)}
 
-A frame with no box is written as the official models write it (§5.2): one all-zero box with label 0 and
+A frame with no box is written as the official models write it (docs/evaluation.md#range-buckets): one all-zero box with label 0 and
 score 0. Label 0 is the pedestrian superclass, so a car evaluation ignores it, and the official tools read the
 file without an empty-array special case. The reader accepts that dummy and an empty list alike and returns
 what the file holds (the dummy row included; the evaluator drops it by label).
@@ -56,7 +56,7 @@ def frame_record(boxes: np.ndarray, scores: np.ndarray, ab_cost: float) -> dict:
     ab = float(ab_cost)
     if not math.isfinite(ab) or ab < 0:
         raise ResultsError(f"write_results: ab_cost must be a finite number >= 0, got {ab_cost!r}")
-    if len(boxes) == 0:   # the official dummy (§5.2)
+    if len(boxes) == 0:   # the official dummy (docs/evaluation.md#range-buckets)
         corners, labels, scores_out = np.zeros((1, 8, 3)), [0], [0.0]
     else:
         corners, labels, scores_out = corners_mmdet3d(boxes), [CAR_LABEL] * len(boxes), scores.tolist()

@@ -1,6 +1,6 @@
 """`emiff train`: train a preset/variant on a DAIR-V2X-C folder, on CPU, one GPU (AMP) or many (torchrun DDP).
 
-Defaults are the official schedule (spec/emiff_model.md §1): AdamW lr 1e-4, weight decay 1e-4, backbone
+Defaults are the official schedule (docs/model.md#input-and-schedule): AdamW lr 1e-4, weight decay 1e-4, backbone
 lr x0.1, grad clip L2 35, step LR x0.1 at epochs 8 and 11 of 12 (no warmup), RepeatDataset x3, batch 1 per
 GPU, multi-scale resize + synchronised flip, filter_empty_gt redraws. Shorter runs scale the milestones
 (8/12 and 11/12 of --epochs).
@@ -233,7 +233,7 @@ def setup_run(args) -> tuple[Run, int]:
         load_backbones(model, args.backbone_weights)
     model = model.to(device)
     ddp = model
-    if world > 1:  # find_unused_parameters as the official config (§1)
+    if world > 1:  # find_unused_parameters as the official config (docs/model.md#input-and-schedule)
         ddp = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
                                                   find_unused_parameters=True)
     opt = make_optimizer(model, args.lr, args.weight_decay, args.backbone_lr_mult, args.dcn_offset_lr_mult)
@@ -335,7 +335,7 @@ def _epoch_loop(r: Run, step: int, epoch: int, skip: int, progress, log, flag: S
                 break
         skip = 0
         ended = b >= r.steps_per_epoch
-        if ended:  # a whole epoch: next LR (step policy by epoch, §1), epoch_K.pt
+        if ended:  # a whole epoch: next LR (step policy by epoch, docs/model.md#input-and-schedule), epoch_K.pt
             epoch, b = epoch + 1, 0
             r.sched.step()
         _save(r, step, epoch, b)

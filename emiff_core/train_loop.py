@@ -12,7 +12,7 @@ from emiff_core.model.config import ModelConfig
 from emiff_core.model.detector import EmiffDetector
 
 OFFICIAL_EPOCHS = 12
-OFFICIAL_MILESTONES = (8, 11)  # step LR x0.1 at the start of these epochs (§1)
+OFFICIAL_MILESTONES = (8, 11)  # step LR x0.1 at the start of these epochs (docs/model.md#input-and-schedule)
 
 
 def make_model(cfg: ModelConfig, wire: str | None = None) -> EmiffDetector:
@@ -27,7 +27,7 @@ def milestones(epochs: int) -> list[int]:
 def make_optimizer(model: nn.Module, lr: float, weight_decay: float, backbone_lr_mult: float,
                    dcn_offset_lr_mult: float = 1.0) -> torch.optim.AdamW:
     """AdamW; parameters whose name contains 'backbone' get lr x backbone_lr_mult (mmcv custom_keys,
-    decay_mult 1.0: every parameter, biases and norms included, keeps weight decay, §1). The offset convs of
+    decay_mult 1.0: every parameter, biases and norms included, keeps weight decay, docs/model.md#input-and-schedule). The offset convs of
     the DCNs (`...dcn.conv_offset.*`) get lr x dcn_offset_lr_mult (mmcv's `dcn_offset_lr_mult`; the official
     config leaves it at 1). Frozen parameters are left out."""
     backbone, offsets, rest = [], [], []

@@ -1,8 +1,8 @@
 """The infrastructure node's work as plain functions (no rclpy): load the half, run it, build the frame.
 
 JPEG bytes -> prepare_image (the same test-time pipeline as offline inference, emiff_core/data/pipeline.py)
--> InfraHalf (backbone, FPN P2, FC encoder: spec/emiff_model.md §2-§3) -> f_T (1, c, h, w) -> msg_codec feature
-frame with the camera it came from (ARCHITECTURE.md §3 "The feature frame").
+-> InfraHalf (backbone, FPN P2, FC encoder: docs/model.md) -> f_T (1, c, h, w) -> msg_codec feature
+frame with the camera it came from (docs/architecture.md#the-feature-frame).
 """
 from __future__ import annotations
 

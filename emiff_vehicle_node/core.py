@@ -1,7 +1,7 @@
 """The vehicle node's work as plain functions (no rclpy): decode and check a feature, build both camera
-views, run VehicleHalf (FC decoder, MCA, CCM, voxel fusion, 3D neck, head, NMS: spec/emiff_model.md §3-§7).
+views, run VehicleHalf (FC decoder, MCA, CCM, voxel fusion, 3D neck, head, NMS: docs/model.md).
 
-Geometry (ARCHITECTURE.md §3), float64 until the ViewBatch: for a point X in vehicle_lidar,
+Geometry (docs/architecture.md#topics-frames-and-stamps), float64 until the ViewBatch: for a point X in vehicle_lidar,
   E_v = inv(T_world<-vehicle_camera) · T_world<-vehicle_lidar,  E_i = inv(T_world<-infrastructure_camera) · T_world<-vehicle_lidar.
 World translations are thousands of metres; composing in float64 leaves E with tens of metres, which the
 model's float32 views hold well (emiff_core/model/views.py).
@@ -91,7 +91,7 @@ class InfraFeature:
 
 
 def expected_shape(cfg: ModelConfig, pad_hw: tuple[int, int]) -> tuple[int, int, int]:
-    """f_T (c, h, w) that InfraHalf gives for a padded input pad_hw (§3: c = C/CCR, h = H_pad/4/2^alpha)."""
+    """f_T (c, h, w) that InfraHalf gives for a padded input pad_hw (docs/model.md#fc-feature-compressor: c = C/CCR, h = H_pad/4/2^alpha)."""
     c = cfg.fc_channels if cfg.use_fc else cfg.channels
     down = 4 * (2 ** cfg.fc_layers if cfg.use_fc else 1)
     return c, pad_hw[0] // down, pad_hw[1] // down

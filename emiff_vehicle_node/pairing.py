@@ -2,7 +2,7 @@
 
 Rule: a vehicle frame takes the NEWEST feature whose stamp is within `max_age_ms` of the vehicle stamp
 (either side: in VIC-Sync the infrastructure image may be captured a little after the vehicle one,
-spec/dair_v2x.md §4), waiting up to `wait_ms` (from when the frame completed) for one; after that it runs
+docs/architecture.md#the-dair-v2x-c-folder), waiting up to `wait_ms` (from when the frame completed) for one; after that it runs
 vehicle-only (f_T = None).
 One refinement: a feature that an earlier frame already used is taken only once the wait is over. The
 feature captured with a frame is usually still being computed when the vehicle frame completes, and the

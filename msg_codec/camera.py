@@ -1,6 +1,6 @@
-"""CameraInfo, PoseStamped and stamps <-> plain numpy (ARCHITECTURE.md §3, topic table).
+"""CameraInfo, PoseStamped and stamps <-> plain numpy (docs/architecture.md#topics-frames-and-stamps, topic table).
 
-Stamps are integer nanoseconds everywhere in the project (STYLE.md §10); builtin_interfaces/Time is (int32 sec,
+Stamps are integer nanoseconds everywhere in the project (docs/architecture.md#stamps-and-determinism); builtin_interfaces/Time is (int32 sec,
 uint32 nanosec). Poses are float64 end to end (world translations are in the thousands of metres).
 
 The quaternion helpers are re-stated here because msg_codec must not import emiff_core; they follow the same

@@ -1,4 +1,4 @@
-"""/diagnostics for the nodes (ARCHITECTURE.md §3: latency, bytes, infra feature age, fused or vehicle-only).
+"""/diagnostics for the nodes (docs/architecture.md#topics-frames-and-stamps: latency, bytes, infra feature age, fused or vehicle-only).
 
 One DiagnosticArray with one DiagnosticStatus per call. Numbers become repr(float) / str(int) strings so a reader
 gets them back exactly; `diagnostic_values` is the inverse. The per-frame records the two nodes publish are read

@@ -1,11 +1,11 @@
 """The exception tree of msg_codec: one root, one class per way a wire input can be wrong.
 
 Every message is one line that carries the offending values and what was expected, e.g.
-`TruncatedFrame("frame is 33 000 B, header declares 33 204 B")` (STYLE.md §8, modelled on foxglove/mcap's
+`TruncatedFrame("frame is 33 000 B, header declares 33 204 B")` (docs/architecture.md#errors, modelled on foxglove/mcap's
 `UnsupportedCompressionError`). All derive from `CodecError`, itself a `ValueError`, so a node can drop a bad
 message with one `except CodecError` and count it.
 
-Feature frame decoding raises, in the order the checks run (ARCHITECTURE.md §3 "The feature frame"):
+Feature frame decoding raises, in the order the checks run (docs/architecture.md#the-feature-frame):
   FrameTooShort -> BadMagic -> UnsupportedVersion -> BadHeaderField -> ShapeError / LimitExceeded
   -> LengthMismatch (TruncatedFrame, TrailingBytes) -> ChecksumMismatch -> DecompressionError
   -> InvalidValue (NonFiniteValue).
@@ -81,7 +81,7 @@ class FormatMismatch(CodecError):
 
 # ---- ROS message conversions -----------------------------------------------------------------------------------------
 class MarkerError(CodecError):
-    """A MarkerArray that is not in the detections encoding (ARCHITECTURE.md §3); names the marker index."""
+    """A MarkerArray that is not in the detections encoding (docs/architecture.md#topics-frames-and-stamps); names the marker index."""
 
 
 class MessageFieldError(CodecError):

@@ -1,4 +1,4 @@
-"""The feature frame: one self-contained, versioned binary record per infrastructure frame (ARCHITECTURE.md §3).
+"""The feature frame: one self-contained, versioned binary record per infrastructure frame (docs/architecture.md#topics-frames-and-stamps).
 
 It travels as the `data` of a sensor_msgs/CompressedImage on /infrastructure/emiff/feature, so "bytes per
 message" is all of it. Layout, little-endian, version 1:
@@ -78,7 +78,7 @@ class Limits:
 
 @dataclass
 class FeatureFrame:
-    """One infrastructure feature with the camera it came from (ARCHITECTURE.md §3 "The feature frame").
+    """One infrastructure feature with the camera it came from (docs/architecture.md#the-feature-frame).
 
     tensor      (C, H, W) or (1, C, H, W) float32: the FC encoder output f_T (post-ReLU in EMIFF)
     K           (3, 3) float64 infrastructure camera intrinsics

@@ -1,5 +1,4 @@
-"""Detections / ground truth as visualization_msgs/MarkerArray, both ways (ARCHITECTURE.md §3 "Detections as
-MarkerArray").
+"""Detections / ground truth as visualization_msgs/MarkerArray, both ways (docs/architecture.md#detections-as-markerarray).
 
 Box layout (re-stated from emiff_core/geometry/boxes.py, which msg_codec must not import): a box is a row
 (x, y, z, l, w, h, yaw) in `vehicle_lidar` (x forward, y left, z up), metres and radians; (x, y, z) is the
@@ -107,7 +106,7 @@ def marker_array_to_boxes(msg: MarkerArray) -> tuple[np.ndarray, np.ndarray, int
     DELETEALL markers and ns "labels" markers are skipped; any other non-CUBE marker is a MarkerError.
     """
     if not msg.markers:
-        raise MarkerError("empty MarkerArray: expected a DELETEALL marker first (ARCHITECTURE.md §3)")
+        raise MarkerError("empty MarkerArray: expected a DELETEALL marker first (docs/architecture.md#topics-frames-and-stamps)")
     rows, scores = [], []
     for i, m in enumerate(msg.markers):
         if m.action == Marker.DELETEALL or m.ns == LABELS_NS:

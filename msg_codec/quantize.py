@@ -1,6 +1,6 @@
 """Quantization maths of the feature frame, numpy only (the torch twin is emiff_core/model/wire_sim.py).
 
-Wire dtypes (ARCHITECTURE.md §3 "The feature frame"): fp32 is the paper's setting; fp16 and int8 are options.
+Wire dtypes (docs/architecture.md#the-feature-frame): fp32 is the paper's setting; fp16 and int8 are options.
 
 fp16: round to nearest even (IEEE cast). Error bound, for x in float32:
     normal range 2^-14 <= |x| <= 65504:   |x - deq| <= 2^-11 * |x|     (half of fp16's 10-bit mantissa ulp)

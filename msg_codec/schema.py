@@ -1,4 +1,4 @@
-"""ros2msg schema text for MCAP channels (ARCHITECTURE.md §4; spec/ros2_from_pypi.md §6).
+"""ros2msg schema text for MCAP channels (docs/architecture.md#files; docs/architecture.md#mcap).
 
 MCAP's `ros2msg` schema encoding is the root type's .msg text followed by every type it depends on,
 recursively, each as "=" * 80 + "\\nMSG: pkg/Type\\n" + its .msg text, each type once. There is no

@@ -1,11 +1,11 @@
-"""`emiff convert DAIR_ROOT OUT.mcap`: the replay topics of ARCHITECTURE.md §3 for every pair, in an MCAP
-(§4: profile ros2, ros2msg schemas, cdr messages, log time = publish time = stamp, zstd chunks).
+"""`emiff convert DAIR_ROOT OUT.mcap`: the replay topics of docs/architecture.md#topics-frames-and-stamps for every pair, in an MCAP
+(docs/architecture.md#files: profile ros2, ros2msg schemas, cdr messages, log time = publish time = stamp, zstd chunks).
 
 Each pair gives 8 messages: vehicle image/camera_info/camera pose/vehicle pose and GT at the vehicle
 image_timestamp, infrastructure image/camera_info/camera pose at the infrastructure image_timestamp.
 A camera whose released calibration is not rigid travels as pose = the rigid frame of its left polar
 decomposition and CameraInfo r = the residual S (msg_codec/camera.py, docs/dataset.md).
-A pair's messages are sorted by log time; pairs follow data_info order (spec/dair_v2x.md §4), so a
+A pair's messages are sorted by log time; pairs follow data_info order (docs/architecture.md#the-dair-v2x-c-folder), so a
 replay gives the frames in the order the evaluation uses. Metadata `emiff.convert` keeps the arguments
 and `emiff.pairs` the pair ids, so that a recording of the detections can be scored later.
 """
@@ -31,7 +31,7 @@ TOPIC_TYPES: dict[str, str] = {
     VEHICLE_POSE: "geometry_msgs/msg/PoseStamped",
     GT_BOXES: "visualization_msgs/msg/MarkerArray",
 }
-# Frames (ARCHITECTURE.md §3).
+# Frames (docs/architecture.md#topics-frames-and-stamps).
 VEHICLE_CAMERA_FRAME = "vehicle_camera"
 INFRA_CAMERA_FRAME = "infrastructure_camera"
 VEHICLE_LIDAR_FRAME = "vehicle_lidar"
@@ -48,7 +48,7 @@ def _image_msg(path: Path, stamp_ns: int, frame_id: str):
     msg.header.stamp = ns_to_stamp(stamp_ns)
     msg.header.frame_id = frame_id
     msg.format = "jpeg"
-    msg.data = path.read_bytes()  # the dataset JPEG as it is (bytes assignment: ~1 ms for 6 MB, §3 of the spec)
+    msg.data = path.read_bytes()  # the dataset JPEG as it is (bytes assignment: ~1 ms for 6 MB, docs/architecture.md#large-messages-and-shared-memory)
     return msg
 
 

@@ -1,4 +1,4 @@
-"""MCAP helpers with raw CDR (ARCHITECTURE.md §4, spec/ros2_from_pypi.md §6).
+"""MCAP helpers with raw CDR (docs/architecture.md#files, docs/architecture.md#mcap).
 
 Writing: profile `ros2`, one schema per message type (encoding `ros2msg`, text from msg_codec.schema),
 one channel per topic (message encoding `cdr`), zstd chunks, and an atomic file: everything goes to
@@ -50,7 +50,7 @@ def msg_class(type_name: str) -> type:
 
 def message_stamp_ns(msg) -> int | None:
     """The stamp a message carries: header.stamp, or the first marker's for a MarkerArray (detections and
-    GT have no top-level header, ARCHITECTURE.md §3); None if it has neither."""
+    GT have no top-level header, docs/architecture.md#topics-frames-and-stamps); None if it has neither."""
     header = getattr(msg, "header", None)
     if header is None:
         markers = getattr(msg, "markers", None)
@@ -68,7 +68,7 @@ def exact_cdr(data: bytes, cls: type, msg=None) -> bytes:
     padding in the encapsulation options, so a raw subscription can get up to 3 extra zero bytes (seen on
     this machine: 37 B serialised -> 40 B received; fragmented samples, > 64 KB, arrive exact). A length that
     is not a multiple of 4 carries no padding; otherwise the exact length comes from a round trip
-    (len(serialize_message(msg)) is exact, spec/ros2_from_pypi.md §5). `msg`: the data already deserialised.
+    (len(serialize_message(msg)) is exact, docs/architecture.md#cdr-serialisation). `msg`: the data already deserialised.
     """
     if len(data) % 4:
         return data

@@ -1,6 +1,6 @@
 """`emiff replay IN.mcap`: publish an MCAP's topics as live ROS 2 topics, with the recorded timing.
 
-Messages go out as the raw CDR bytes of the file (publisher.publish(bytes), spec/ros2_from_pypi.md §6),
+Messages go out as the raw CDR bytes of the file (publisher.publish(bytes), docs/architecture.md#mcap),
 in file order (the converter's order: pairs in data_info order, each pair sorted by log time), at
 log-time spacing divided by --rate. Each topic is published with the QoS its recording says the original
 publisher offered (channel metadata `offered_qos_profiles`, as rosbag2 stores it; RELIABLE when absent),
@@ -85,7 +85,7 @@ def restamp_cdr(data: bytes, stamp_ns: int) -> bytes:
     """Overwrite header.stamp of a CDR message whose FIRST field is a std_msgs/Header.
 
     The 4-byte encapsulation header comes first (byte 1: 0x01 little endian, 0x00 big endian), then
-    int32 sec and uint32 nanosec at payload offsets 0 and 4, already aligned (spec/ros2_from_pypi.md §5).
+    int32 sec and uint32 nanosec at payload offsets 0 and 4, already aligned (docs/architecture.md#cdr-serialisation).
     Patching 8 bytes avoids a deserialise/serialise round trip of a 6 MB image.
     """
     order = "little" if data[1] & 1 else "big"

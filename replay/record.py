@@ -1,4 +1,4 @@
-"""`emiff record TOPIC... -o OUT.mcap`: raw subscriptions written to an MCAP (ARCHITECTURE.md §4 profile).
+"""`emiff record TOPIC... -o OUT.mcap`: raw subscriptions written to an MCAP (docs/architecture.md#files profile).
 
 Types come from the ROS graph (the recorder waits until each topic has a publisher), schema text from
 msg_codec.schema. Subscriptions are raw (exact wire bytes), with the publishers' reliability and

@@ -1,10 +1,10 @@
-"""A recording of the detections topic -> DAIR-V2X result JSONs (ARCHITECTURE.md §4), for `emiff eval --mcap`
+"""A recording of the detections topic -> DAIR-V2X result JSONs (docs/architecture.md#files), for `emiff eval --mcap`
 and the demo summary.
 
-Which vehicle frame a detections message belongs to comes from its stamp (= vehicle image stamp, §3) and
+Which vehicle frame a detections message belongs to comes from its stamp (= vehicle image stamp, docs/architecture.md#topics-frames-and-stamps) and
 the `emiff.pairs` metadata that `emiff convert` writes ([[vehicle_stamp_ns, vehicle_id, infra_id,
 infra_stamp_ns], ...]); `emiff demo` copies it into its recording. A recording without it can borrow it from
-the converted input (`pairs_from`). ab_cost (bytes sent for the frame, spec/dair_v2x.md §5.7) is the feature
+the converted input (`pairs_from`). ab_cost (bytes sent for the frame, docs/evaluation.md#ab-bytes-per-frame) is the feature
 payload the vehicle node used, from its /diagnostics; without diagnostics, the payload of the recorded feature
 with the pair's infrastructure stamp; 0 for a vehicle-only frame or when ab_from_features is False.
 """

@@ -1,5 +1,5 @@
 """`emiff topic list|hz|bw|echo`: small equivalents of `ros2 topic` (ros2cli is not on PyPI,
-spec/ros2_from_pypi.md §7).
+docs/architecture.md#what-pypi-lacks).
 
   list              topic names and types
   hz TOPIC          receive rate; min/max/std of the inter-arrival times over a window

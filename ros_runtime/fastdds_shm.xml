@@ -1,6 +1,6 @@
 <?xml version="1.0" encoding="UTF-8"?>
 <!-- Fast DDS 2.x profile: a 64 MB shared-memory segment so that 1920x1080 frames (multi-MB samples)
-     pass between local processes without fragmentation loss (spec/ros2_from_pypi.md §3), plus UDPv4
+     pass between local processes without fragmentation loss (docs/architecture.md#large-messages-and-shared-memory), plus UDPv4
      for other hosts. Only the publisher's setting matters, but every process of the project loads it. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>

@@ -38,7 +38,7 @@ def run_node(name: str, make_node, setup_error: type[Exception], args: list[str]
     MultiThreadedExecutor), tear down in finally. SIGINT/SIGTERM -> 0; a `setup_error` (a bad parameter)
     -> its one line on stderr and 2. rclpy is imported here, after the profile is set."""
     import sys
-    use_shm_profile()  # before rclpy.init: Fast DDS reads it when the participant is made (spec/ros2_from_pypi.md §3)
+    use_shm_profile()  # before rclpy.init: Fast DDS reads it when the participant is made (docs/architecture.md#large-messages-and-shared-memory)
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
     rclpy.init(args=sys.argv if args is None else args)

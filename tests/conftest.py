@@ -1,5 +1,5 @@
 """Shared fixtures. Multi-process ROS tests each get their own ROS_DOMAIN_ID, LOCALHOST discovery,
-a temporary ROS_LOG_DIR and the shared-memory Fast DDS profile (spec/ros2_from_pypi.md §3-4)."""
+a temporary ROS_LOG_DIR and the shared-memory Fast DDS profile (docs/architecture.md#large-messages-and-shared-memory, docs/architecture.md#test-isolation)."""
 from __future__ import annotations
 
 import os

@@ -1,7 +1,7 @@
 """The DAIR-V2X-C (VIC3D) cooperative reader: one PairSample per `cooperative/data_info.json` entry.
 
-Layout and schemas: spec/dair_v2x.md §1-§2; frames and the system error offset: §3 and ARCHITECTURE.md §3;
-splits: §4; ground truth: §5.1; VIC-Async-k: §8. Poses (T_a_b maps b -> a, transforms.py):
+Layout and schemas: docs/architecture.md#the-dair-v2x-c-folder; frames and the system error offset: docs/architecture.md#frames-and-calibration and docs/architecture.md#topics-frames-and-stamps;
+splits: docs/architecture.md#the-dair-v2x-c-folder; ground truth: docs/evaluation.md#ground-truth-per-frame; VIC-Async-k: docs/dataset.md#vic-async-k-which-batch-range. Poses (T_a_b maps b -> a, transforms.py):
 
   T_world_vehicle_lidar = novatel_to_world ∘ lidar_to_novatel
   T_world_vehicle_cam   = T_world_vehicle_lidar ∘ inv(lidar_to_camera)
@@ -36,7 +36,7 @@ from emiff_core.geometry.boxes import boxes_from_dair_corners
 from emiff_core.geometry.transforms import inv_T, transform_points
 
 VEHICLE, INFRA, COOP = "vehicle-side", "infrastructure-side", "cooperative"
-CAR_TYPES = frozenset({"car", "van", "truck", "bus"})   # the car superclass (spec §5.1, any case)
+CAR_TYPES = frozenset({"car", "van", "truck", "bus"})   # the car superclass (docs/evaluation.md#ground-truth-per-frame, any case)
 
 _log = logging.getLogger(__name__)
 
@@ -102,14 +102,14 @@ class _Reader:
 
     # ---- data_info -------------------------------------------------------------------------------
     def coop_entries(self) -> list:
-        return read_json_list(self.coop_info_path, "the DAIR-V2X-C layout, spec/dair_v2x.md §1")
+        return read_json_list(self.coop_info_path, "the DAIR-V2X-C layout, docs/architecture.md#the-dair-v2x-c-folder")
 
     def side_index(self, side: str) -> dict[str, tuple[int, dict]]:
         """Frame id (image_path[-10:-4]) -> (position, entry) of one side's data_info."""
         if side not in self._index:
             path = self._side_info[side]
             index: dict[str, tuple[int, dict]] = {}
-            for n, entry in enumerate(read_json_list(path, "the DAIR-V2X-C layout, spec/dair_v2x.md §1")):
+            for n, entry in enumerate(read_json_list(path, "the DAIR-V2X-C layout, docs/architecture.md#the-dair-v2x-c-folder")):
                 fid = frame_id(field(entry, "image_path", path, f"[{n}]."), path, f"[{n}].image_path")
                 if fid in index:
                     raise DatasetError(path, f"[{n}].image_path", "each frame id once",
@@ -139,7 +139,7 @@ class _Reader:
                                f"{rel} -> {real}")
         return path, f"{info.name} {where}{key}"
 
-    # ---- VIC-Async-k (spec §8) -------------------------------------------------------------------
+    # ---- VIC-Async-k (docs/dataset.md#vic-async-k-which-batch-range) -------------------------------------------------------------------
     def async_infra_id(self, iid: str, k: int, origin_field: str) -> str | None:
         """The infra id to use for sync infra frame `iid`, or None when the pair is dropped."""
         if k == 0:
@@ -203,7 +203,7 @@ class _Reader:
             obj = read_json_dict(path, origin)
             raw_K = field(obj, "cam_K", path)
             nested = isinstance(raw_K, list) and bool(raw_K) and isinstance(raw_K[0], list)
-            # released form: 9 floats, row-major (§2); a nested 3x3 is accepted too
+            # released form: 9 floats, row-major (docs/architecture.md#the-dair-v2x-c-folder); a nested 3x3 is accepted too
             K = matrix(raw_K, 3, 3, path, "cam_K") if nested else flat(raw_K, 9, path, "cam_K").reshape(3, 3)
             D = flat(field(obj, "cam_D", path), 5, path, "cam_D")
             size = None
@@ -245,14 +245,14 @@ class _Reader:
             delta = _offset(obj["relative_error"], path, "relative_error") if "relative_error" in obj else None
             return affine(obj, path), delta
         T_world_vlidar, delta = self._cached("v2w", path, build)
-        if delta is None:    # no relative_error in this release: the pair's system_error_offset (§3)
+        if delta is None:    # no relative_error in this release: the pair's system_error_offset (docs/architecture.md#frames-and-calibration)
             delta = pair_offset()
         T = T_world_vlidar.copy()
-        T[:2, 3] += delta    # the offset lives in `world`, added to the infra -> world translation (§3)
+        T[:2, 3] += delta    # the offset lives in `world`, added to the infra -> world translation (docs/architecture.md#frames-and-calibration)
         cam, image = self._camera(INFRA, e, where, T @ inv_T(T_cam_vlidar))
         return cam, delta, image, self._stamp(INFRA, e, where)
 
-    # ---- labels (spec §5.1) ----------------------------------------------------------------------
+    # ---- labels (docs/evaluation.md#ground-truth-per-frame) ----------------------------------------------------------------------
     def labels(self, entry: dict, where: str, T_world_lidar: np.ndarray):
         """(corners_world (N,8,3), boxes (N,7) in vehicle_lidar, types) of the car superclass."""
         info = self.coop_info_path
@@ -267,7 +267,7 @@ class _Reader:
             if kind.lower() not in CAR_TYPES:
                 continue
             dims = field(item, "3d_dimensions", path, p)
-            # l, w or h == 0 marks an unusable box; only world_8_points carries valid 3D (§2, §5.1)
+            # l, w or h == 0 marks an unusable box; only world_8_points carries valid 3D (docs/architecture.md#the-dair-v2x-c-folder, docs/evaluation.md#ground-truth-per-frame)
             if any(number(field(dims, k, path, p + "3d_dimensions."), path, f"{p}3d_dimensions.{k}") == 0
                    for k in ("l", "w", "h")):
                 continue
@@ -287,7 +287,7 @@ class _Reader:
             return _offset(field(entry, "system_error_offset", info, where), info, where + "system_error_offset")
         icam, delta, iimage, istamp = self.infra(iid, where + "infrastructure_image_path", pair_offset)
         time_diff_ms = 0.0
-        if iid != sync_iid:   # VIC-Async-k: stamps are µs, time_diff in ms (spec §8)
+        if iid != sync_iid:   # VIC-Async-k: stamps are µs, time_diff in ms (docs/dataset.md#vic-async-k-which-batch-range)
             sync_where, sync_entry = self.side_entry(INFRA, sync_iid, where + "infrastructure_image_path")
             time_diff_ms = (self._stamp(INFRA, sync_entry, sync_where) - istamp) / 1000.0
         corners_world, boxes, types = self.labels(entry, where, T_world_lidar)
@@ -299,7 +299,7 @@ class _Reader:
 
 
 def _offset(value: object, path: Path, name: str) -> tuple[float, float]:
-    """{"delta_x", "delta_y"} in metres, either "" -> 0; the whole field "" -> (0, 0) (spec §1-§2)."""
+    """{"delta_x", "delta_y"} in metres, either "" -> 0; the whole field "" -> (0, 0) (docs/architecture.md#the-dair-v2x-c-folder)."""
     if isinstance(value, str) and not value.strip():
         return 0.0, 0.0
     if not isinstance(value, dict):

@@ -1,6 +1,6 @@
 """Strict, one-line-error parsing of the untrusted values inside DAIR-V2X-C files.
 
-Numbers may be JSON numbers or strings (some releases store strings, spec/dair_v2x.md §2): every number
+Numbers may be JSON numbers or strings (some releases store strings, docs/architecture.md#the-dair-v2x-c-folder): every number
 goes through float(), never eval. Each helper takes the file path and the field name so that a failure
 becomes a DatasetError naming both (errors.py).
 """
@@ -152,7 +152,7 @@ def number(value: object, path: Path, name: str) -> float:
 
 
 def number_or_zero(value: object, path: Path, name: str) -> float:
-    """As number(), but "" means 0 (empty system-error deltas, spec/dair_v2x.md §2 and §8)."""
+    """As number(), but "" means 0 (empty system-error deltas, docs/architecture.md#the-dair-v2x-c-folder and docs/dataset.md#vic-async-k-which-batch-range)."""
     if isinstance(value, str) and not value.strip():
         return 0.0
     return number(value, path, name)
@@ -212,7 +212,7 @@ def flat(value: object, n: int, path: Path, name: str) -> np.ndarray:
 
 
 def vector3(value: object, path: Path, name: str) -> np.ndarray:
-    """(3,) translation from [[x],[y],[z]] (the released form) or [x, y, z] (spec/dair_v2x.md §2)."""
+    """(3,) translation from [[x],[y],[z]] (the released form) or [x, y, z] (docs/architecture.md#the-dair-v2x-c-folder)."""
     if isinstance(value, list):
         fast = _fast_array(value, (3, 1) if value and isinstance(value[0], list) else (3,))
         if fast is not None:
@@ -271,7 +271,7 @@ def stamp_us(value: object, path: Path, name: str) -> int:
 
 
 def frame_id(rel_path: object, path: Path, name: str) -> str:
-    """The 6-digit frame id of an image/pcd path: `path[-10:-4]`, as the toolkit takes it (spec §1)."""
+    """The 6-digit frame id of an image/pcd path: `path[-10:-4]`, as the toolkit takes it (docs/architecture.md#the-dair-v2x-c-folder)."""
     rel = text(rel_path, path, name)
     fid = rel[-10:-4]
     if len(rel) < 10 or not fid.isdigit() or len(fid) != 6:

@@ -1,11 +1,11 @@
 """Image and label pipeline: PairSample -> model input, the same for training, offline inference and the nodes.
 
-Follows the official `MultiViewPipeline` (spec/emiff_model.md §1):
+Follows the official `MultiViewPipeline` (docs/model.md#input-and-schedule):
   LoadImage (BGR -> RGB) -> RandomFlip3D (p 0.5, both views and the GT boxes together) -> Resize (keep ratio;
   training samples the target in 'range' mode, test uses `image_size`) -> Normalize (mmcv mean/std) -> Pad
   (bottom/right, zeros, to `pad_divisor`) -> ObjectRangeFilter (training only).
-The vehicle view draws the flip and the resize target; the infrastructure view gets the same ones (§1).
-Geometry stays as stored: a flipped view keeps its K and E; the voxel projection un-flips (§6).
+The vehicle view draws the flip and the resize target; the infrastructure view gets the same ones (docs/model.md#input-and-schedule).
+Geometry stays as stored: a flipped view keeps its K and E; the voxel projection un-flips (docs/model.md#voxel-fusion).
 """
 from __future__ import annotations
 
@@ -23,11 +23,11 @@ from emiff_core.geometry.boxes import wrap_angle
 from emiff_core.model.config import ModelConfig
 from emiff_core.model.views import ViewBatch
 
-# mmcv Normalize of the official config (§1), applied after BGR -> RGB
+# mmcv Normalize of the official config (docs/model.md#input-and-schedule), applied after BGR -> RGB
 MEAN_RGB = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 STD_RGB = np.array([58.395, 57.12, 57.375], dtype=np.float32)
 _MEAN_RGB_3, _STD_RGB_3 = MEAN_RGB.reshape(3, 1, 1), STD_RGB.reshape(3, 1, 1)
-# ObjectRangeFilter of the training pipeline: BEV (x0, y0, x1, y1), centre strictly inside (§1)
+# ObjectRangeFilter of the training pipeline: BEV (x0, y0, x1, y1), centre strictly inside (docs/model.md#input-and-schedule)
 TRAIN_BEV_RANGE = (0.0, -39.68, 92.16, 39.68)
 FLIP_RATIO = 0.5
 MAX_REDRAWS = 1000  # filter_empty_gt: give up with an error rather than loop forever on an all-empty set
@@ -65,7 +65,7 @@ def keep_ratio_size(w: int, h: int, target: tuple[int, int]) -> tuple[int, int]:
 
 
 def sample_train_target(rng: np.random.Generator, scales) -> tuple[int, int]:
-    """Resize 'range' mode: long edge ~U{long_lo..long_hi}, short edge ~U{short_lo..short_hi} (§1)."""
+    """Resize 'range' mode: long edge ~U{long_lo..long_hi}, short edge ~U{short_lo..short_hi} (docs/model.md#input-and-schedule)."""
     longs = [max(s) for s in scales]
     shorts = [min(s) for s in scales]
     return int(rng.integers(min(longs), max(longs) + 1)), int(rng.integers(min(shorts), max(shorts) + 1))
@@ -74,7 +74,7 @@ def sample_train_target(rng: np.random.Generator, scales) -> tuple[int, int]:
 def _resize(bgr: np.ndarray, target: tuple[int, int], flip: bool) -> tuple[np.ndarray, tuple[float, float]]:
     """(H, W, 3) BGR -> (h, w, 3) BGR flipped (optional) and resized keeping the ratio, (sw, sh)."""
     h0, w0 = bgr.shape[:2]
-    if flip:  # the official order flips before the resize (§1)
+    if flip:  # the official order flips before the resize (docs/model.md#input-and-schedule)
         bgr = cv2.flip(bgr, 1)
     w, h = keep_ratio_size(w0, h0, target)
     if w < 1 or h < 1:  # a 1x3000 image would resize to width 0 and cv2.resize would raise
@@ -132,7 +132,7 @@ def prepare_image(src: bytes | np.ndarray, cfg: ModelConfig):
 
 
 def flip_boxes(boxes: np.ndarray) -> np.ndarray:
-    """Mirror (N, 7) boxes across the x-z plane of vehicle_lidar: y -> -y, yaw -> -yaw (§1)."""
+    """Mirror (N, 7) boxes across the x-z plane of vehicle_lidar: y -> -y, yaw -> -yaw (docs/model.md#input-and-schedule)."""
     out = np.array(boxes, dtype=np.float64, copy=True).reshape(-1, 7)
     out[:, 1] = -out[:, 1]
     out[:, 6] = -out[:, 6]
@@ -140,7 +140,7 @@ def flip_boxes(boxes: np.ndarray) -> np.ndarray:
 
 
 def range_filter(boxes: np.ndarray, bev_range=TRAIN_BEV_RANGE) -> np.ndarray:
-    """Keep boxes whose BEV centre is strictly inside (x0, y0, x1, y1); yaw wrapped to [-pi, pi) (§1)."""
+    """Keep boxes whose BEV centre is strictly inside (x0, y0, x1, y1); yaw wrapped to [-pi, pi) (docs/model.md#input-and-schedule)."""
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     x0, y0, x1, y1 = bev_range
     keep = (boxes[:, 0] > x0) & (boxes[:, 1] > y0) & (boxes[:, 0] < x1) & (boxes[:, 1] < y1)
@@ -168,19 +168,19 @@ class FrameSample:
 def apply_pipeline(pair: PairSample, cfg: ModelConfig, flip: bool, target: tuple[int, int],
                    filter_gt: bool) -> FrameSample:
     """Load both images, flip (both views and the GT together), resize to `target` keeping the ratio,
-    normalise; filter_gt: the training ObjectRangeFilter (§1)."""
+    normalise; filter_gt: the training ObjectRangeFilter (docs/model.md#input-and-schedule)."""
     veh, inf = load_image(pair.vehicle_image), load_image(pair.infra_image)
     gt = np.asarray(pair.gt_boxes, dtype=np.float64).reshape(-1, 7)
     gt = flip_boxes(gt) if flip else gt
     gt = range_filter(gt) if filter_gt else gt
     veh_img, veh_scale, _ = resize_normalize(veh, target, flip)
-    inf_img, inf_scale, _ = resize_normalize(inf, target, flip)  # same flip and target as the vehicle (§1)
+    inf_img, inf_scale, _ = resize_normalize(inf, target, flip)  # same flip and target as the vehicle (docs/model.md#input-and-schedule)
     return FrameSample(pair.vehicle_id, veh_img, inf_img, veh_scale, inf_scale, flip,
                        np.asarray(pair.vehicle_cam.K), np.asarray(pair.infra_cam.K), pair.E_v, pair.E_i, gt)
 
 
 def process_pair(pair: PairSample, cfg: ModelConfig, rng: np.random.Generator | None) -> FrameSample:
-    """rng None: the test pipeline (image_size, no flip, no GT filter). Else the training one (§1)."""
+    """rng None: the test pipeline (image_size, no flip, no GT filter). Else the training one (docs/model.md#input-and-schedule)."""
     if rng is None:
         return apply_pipeline(pair, cfg, False, tuple(cfg.image_size), filter_gt=False)
     flip = bool(rng.random() < FLIP_RATIO)
@@ -227,7 +227,7 @@ def make_collate(pad_divisor: int):
 
 
 class PairDataset(Dataset):
-    """Pairs through the pipeline; `repeat` is the official RepeatDataset (one epoch = repeat passes, §1).
+    """Pairs through the pipeline; `repeat` is the official RepeatDataset (one epoch = repeat passes, docs/model.md#input-and-schedule).
 
     Training randomness (flip, scale, filter_empty_gt redraws) comes from a generator keyed by
     (seed, epoch, index), so it does not depend on worker count, rank or where a run was resumed.
@@ -254,6 +254,6 @@ class PairDataset(Dataset):
             s = process_pair(self.pairs[i], self.cfg, rng)
             if len(s.gt_boxes):
                 return s
-            i = int(rng.integers(len(self.pairs)))  # filter_empty_gt: redraw another sample at random (§1)
+            i = int(rng.integers(len(self.pairs)))  # filter_empty_gt: redraw another sample at random (docs/model.md#input-and-schedule)
         raise ValueError(f"PairDataset: {MAX_REDRAWS} draws in a row had no GT box inside {TRAIN_BEV_RANGE}; "
                          "the training split needs frames with cars in range")

@@ -1,4 +1,4 @@
-"""Cooperative split files (`cooperative-split-data.json`, spec/dair_v2x.md §4).
+"""Cooperative split files (`cooperative-split-data.json`, docs/architecture.md#the-dair-v2x-c-folder).
 
 The file maps split names to lists of ids; `cooperative_split[split]` holds the **vehicle** frame ids of
 the pairs, and a pair is kept when its vehicle id is listed (VICDataset.get_split), in data_info order.

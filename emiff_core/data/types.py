@@ -58,5 +58,5 @@ class PairSample:
 
     @property
     def P_i(self) -> np.ndarray:
-        """(3,4) projection into the infrastructure image: K_i · E_i[:3] (spec/dair_v2x.md §3(b))."""
+        """(3,4) projection into the infrastructure image: K_i · E_i[:3] (docs/architecture.md#frames-and-calibration)."""
         return self.infra_cam.K @ self.E_i[:3]

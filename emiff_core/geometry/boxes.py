@@ -5,7 +5,7 @@ A box is a row (x, y, z, l, w, h, yaw) in `vehicle_lidar` (x forward, y left, z 
   l          extent along the heading, w across it, h vertical,
   yaw_rad    rotation about +z, counter-clockwise from +x toward +y; 0 means the length lies along +x.
 
-Two corner orders are in use (spec/dair_v2x.md §2-§3):
+Two corner orders are in use (docs/architecture.md):
 
   DAIR order (`get_3d_8points`, `world_8_points` labels)      mmdet3d order (submission files `boxes_3d`)
   seen from above, yaw = 0 (x up the page, y to the left):    index bits over (dx, dy, dz) with origin
@@ -58,7 +58,7 @@ def boxes_from_dair_corners(corners: np.ndarray) -> np.ndarray:
 
     Centre: mid of corners 0/2 in x, y and of 0/4 in z; yaw from corner 3 to corner 0; roll and pitch
     (present when world corners are mapped into a tilted vehicle frame) are dropped, as the official
-    converter does (spec/emiff_model.md §10).
+    converter does (docs/model.md#calibration-and-labels).
     """
     c = np.asarray(corners, dtype=np.float64).reshape(-1, 8, 3)
     centre_xy = (c[:, 0, :2] + c[:, 2, :2]) / 2

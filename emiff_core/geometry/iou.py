@@ -1,4 +1,4 @@
-"""Rotated box IoU as the DAIR-V2X evaluator defines it (spec/dair_v2x.md §5.4), vectorised with numpy.
+"""Rotated box IoU as the DAIR-V2X evaluator defines it (docs/evaluation.md#iou), vectorised with numpy.
 
 Boxes are compared through their 8 corners in a *canonical* order: corners 0-3 the bottom face
 counter-clockwise seen from above, 4-7 the top face (4 above 0, ...). The two corner orders of the project
@@ -30,8 +30,8 @@ import numpy as np
 
 from emiff_core.geometry.boxes import corners_mmdet3d
 
-PERM_DAIR = (3, 2, 1, 0, 7, 6, 5, 4)     # spec §5.4 perm_label
-PERM_MMDET3D = (0, 4, 7, 3, 1, 5, 6, 2)  # spec §5.4 perm_pred
+PERM_DAIR = (3, 2, 1, 0, 7, 6, 5, 4)     # docs/evaluation.md#iou perm_label
+PERM_MMDET3D = (0, 4, 7, 3, 1, 5, 6, 2)  # docs/evaluation.md#iou perm_pred
 
 _TOL_M = 1e-9        # inside / on-edge tolerance, metres (scaled up for large coordinates)
 _CHUNK = 100_000     # pairs per vectorised step (24 candidate points each)
@@ -123,7 +123,7 @@ def paired_iou_corners(c1: np.ndarray, c2: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def _volume(c: np.ndarray) -> np.ndarray:
-    """(K, 8, 3) canonical corners -> |c0-c1|·|c1-c2|·|c0-c4| (spec §5.4 box3d_vol)."""
+    """(K, 8, 3) canonical corners -> |c0-c1|·|c1-c2|·|c0-c4| (docs/evaluation.md#iou box3d_vol)."""
     n = np.linalg.norm
     return n(c[:, 0] - c[:, 1], axis=-1) * n(c[:, 1] - c[:, 2], axis=-1) * n(c[:, 0] - c[:, 4], axis=-1)
 

@@ -40,7 +40,7 @@ def transform_points(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
 def project(K: np.ndarray, T_cam_src: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Project (N,3) points of frame src into pixels: returns uv (N,2) and depth (N,).
 
-    u = P0·X / P2·X with P = K·[R|t] (spec/dair_v2x.md §3); callers keep only depth > 0.
+    u = P0·X / P2·X with P = K·[R|t] (docs/architecture.md#frames-and-calibration); callers keep only depth > 0.
     """
     cam = transform_points(T_cam_src, pts)
     depth = cam[:, 2]

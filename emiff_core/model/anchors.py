@@ -1,9 +1,9 @@
-"""Anchors of the head (spec/emiff_model.md §7), AlignedAnchor3DRangeGenerator equivalent.
+"""Anchors of the head (docs/model.md#3d-neck-head-and-losses), AlignedAnchor3DRangeGenerator equivalent.
 
 One anchor per BEV cell (Y, X) and rotation: centres at the voxel (x, y) centres (bin midpoints of
 point_cloud_range with n_voxels, the same grid as voxel.py), size cfg.anchor_size, z = anchor_bottom_z
 + h/2 (our boxes carry the centre z). Layout is ours, (x, y, z, l, w, h, yaw) with l along the heading:
-the official anchors (x_size=3.9, y_size=1.6) at yaw 0 / 1.57 are the same boxes (§10.4).
+the official anchors (x_size=3.9, y_size=1.6) at yaw 0 / 1.57 are the same boxes (docs/model.md#calibration-and-labels).
 
 Flat order: ((iy * X) + ix) * A + a, which is the order of the head outputs permuted to (B, Y, X, A).
 Paper: 288 * 248 * 2 = 142,848 anchors.

@@ -1,4 +1,4 @@
-"""Anchor-to-GT assignment: MaxIoUAssigner with BboxOverlapsNearest3D (spec/emiff_model.md §7).
+"""Anchor-to-GT assignment: MaxIoUAssigner with BboxOverlapsNearest3D (docs/model.md#3d-neck-head-and-losses).
 
 IoU is axis-aligned in BEV after snapping each box's yaw to the nearest of 0 / 90 degrees (the box's
 (l, w) footprint is swapped when |yaw| mod π is past π/4). Per anchor: IoU < neg_iou_thr -> negative,

@@ -1,4 +1,4 @@
-"""ResNet 18/34/50/101 image backbone (spec/emiff_model.md §2).
+"""ResNet 18/34/50/101 image backbone (docs/model.md#backbones-and-fpn).
 
 mmdet ResNet in 'pytorch' style (the stride sits on the 3x3 conv of a bottleneck), four stages,
 out_indices (0, 1, 2, 3): strides 4/8/16/32. The stem and layer1 are frozen (`frozen_stages=1`,
@@ -22,7 +22,7 @@ _LAYOUT = {18: ("basic", (2, 2, 2, 2)), 34: ("basic", (3, 4, 6, 3)),
 
 
 def stage_channels(depth: int) -> tuple[int, int, int, int]:
-    """Output channels of the four stages: the FPN's in_channels (§2: [256, 512, 1024, 2048] for R50)."""
+    """Output channels of the four stages: the FPN's in_channels (docs/model.md#backbones-and-fpn: [256, 512, 1024, 2048] for R50)."""
     if depth not in _LAYOUT:
         raise ValueError(f"ResNet depth {depth}: expected one of {sorted(_LAYOUT)}")
     mult = 4 if _LAYOUT[depth][0] == "bottleneck" else 1
@@ -104,7 +104,7 @@ class ResNet(nn.Module):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
     def _freeze(self) -> None:
-        """§2: frozen_stages=1 freezes the stem and layer1; BN affine params never train (requires_grad False).
+        """docs/model.md#backbones-and-fpn: frozen_stages=1 freezes the stem and layer1; BN affine params never train (requires_grad False).
 
         As in mmdet, frozen_stages=0 freezes only the stem and -1 nothing; norm_eval=False lets every BN train
         (statistics and affine): that is for backbones trained from scratch (no ImageNet weights), where frozen
@@ -123,7 +123,7 @@ class ResNet(nn.Module):
                     p.requires_grad_(False)
 
     def train(self, mode: bool = True) -> "ResNet":
-        """norm_eval=True (§2): every BN keeps using its running statistics, also in training."""
+        """norm_eval=True (docs/model.md#backbones-and-fpn): every BN keeps using its running statistics, also in training."""
         super().train(mode)
         if not self.norm_eval:
             return self
@@ -144,7 +144,7 @@ class ResNet(nn.Module):
 def load_backbone_weights(module: ResNet, path: str | Path) -> None:
     """Load a torchvision-format ResNet state dict file (e.g. an ImageNet resnet50 .pth) into `module`.
 
-    The paper initialises both backbones from ImageNet (§2); this project downloads nothing, so the
+    The paper initialises both backbones from ImageNet (docs/model.md#backbones-and-fpn); this project downloads nothing, so the
     user supplies the file. Loaded with weights_only=True (no pickle code runs); the classifier `fc.*`
     is dropped; any other missing or unexpected key is an error naming the keys.
     """

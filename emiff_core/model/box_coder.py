@@ -1,4 +1,4 @@
-"""Box coder DeltaXYZWLHRBBoxCoder and the direction-bin helpers (spec/emiff_model.md §7).
+"""Box coder DeltaXYZWLHRBBoxCoder and the direction-bin helpers (docs/model.md#3d-neck-head-and-losses).
 
 Boxes are ours, (x, y, z, l, w, h, yaw) with centre z, so the official "z + h/2" shift is already done.
 Targets: (dx/d, dy/d, dz/ha, log(l/la), log(w/wa), log(h/ha), yaw - yaw_a), d = sqrt(la^2 + wa^2).
@@ -10,7 +10,7 @@ import math
 import torch
 from torch import Tensor
 
-DIR_OFFSET = -math.pi / 2    # Anchor3DHead dir_offset (§7)
+DIR_OFFSET = -math.pi / 2    # Anchor3DHead dir_offset (docs/model.md#3d-neck-head-and-losses)
 DIR_LIMIT_OFFSET = 0.0       # Anchor3DHead dir_limit_offset
 NUM_DIR_BINS = 2
 
@@ -39,7 +39,7 @@ def decode(anchors: Tensor, deltas: Tensor) -> Tensor:
 
 
 def direction_target(yaw: Tensor) -> Tensor:
-    """Direction bin of a GT yaw: floor(limit_period(yaw - dir_offset, 0, 2π) / π), in {0, 1} (§7)."""
+    """Direction bin of a GT yaw: floor(limit_period(yaw - dir_offset, 0, 2π) / π), in {0, 1} (docs/model.md#3d-neck-head-and-losses)."""
     off = limit_period(yaw - DIR_OFFSET, DIR_LIMIT_OFFSET, 2 * math.pi)
     return torch.clamp(torch.floor(off / (2 * math.pi / NUM_DIR_BINS)).long(), 0, NUM_DIR_BINS - 1)
 
@@ -47,7 +47,7 @@ def direction_target(yaw: Tensor) -> Tensor:
 def yaw_with_direction(yaw: Tensor, dir_bin: Tensor) -> Tensor:
     """Decoded yaw made to agree with the predicted direction bin, returned in (-π, π].
 
-    Official: θ = limit_period(θ - off, 0, π) + off + π·dir (§7); bin 0 gives [-π/2, π/2), bin 1
+    Official: θ = limit_period(θ - off, 0, π) + off + π·dir (docs/model.md#3d-neck-head-and-losses); bin 0 gives [-π/2, π/2), bin 1
     [π/2, 3π/2). The last step wraps to (-π, π] (the same box; our boxes keep yaw in one period).
     """
     yaw = limit_period(yaw - DIR_OFFSET, DIR_LIMIT_OFFSET, math.pi) + DIR_OFFSET + math.pi * dir_bin.to(yaw.dtype)

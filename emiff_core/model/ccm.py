@@ -1,12 +1,12 @@
-"""CCM: camera-aware channel masking (spec/emiff_model.md §5, `CCMNet(C, mid, C, reduction=1)`).
+"""CCM: camera-aware channel masking (docs/model.md#ccm, `CCMNet(C, mid, C, reduction=1)`).
 
 One module, shared by both cameras: the per-side features are stacked in camera order (veh, inf) to
 (n*B, C, H, W) and each camera's 16-vector (intrinsics after resize, then the 12 values of [R|t] of
 vehicle_lidar -> camera) is normalised by BatchNorm1d(16) over all n*B vectors, mapped by an MLP and
 an SE layer to a channel mask M, which gates a Conv3x3+BN+ReLU feature branch; a 1x1 conv follows.
-No residual. 54,816 parameters at C = mid = 64 (§11).
+No residual. 54,816 parameters at C = mid = 64 (docs/model.md#parameter-counts).
 
-Intrinsic quirk (§5): the official vector is [K00, K11, K02, K12] of ida @ K4 with K4's 4th column
+Intrinsic quirk (docs/model.md#ccm): the official vector is [K00, K11, K02, K12] of ida @ K4 with K4's 4th column
 zero, so a flipped frame gets fx' = -sw*fx and cx' = -sw*cx (not W - cx). Replicated exactly.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""FC: the feature compressor (spec/emiff_model.md §3, `NaiveCompressor_UNet`).
+"""FC: the feature compressor (docs/model.md#fc-feature-compressor, `NaiveCompressor_UNet`).
 
 Split into the two halves that run on different machines:
 * `FCEncoder` (infrastructure node): channel compressor CC = Conv3x3(C->c)+BN(eps 1e-3, mom 0.01)+ReLU,
@@ -6,7 +6,7 @@ Split into the two halves that run on different machines:
   transmitted tensor f^T (B, c, H/4/2^alpha, W/4/2^alpha); c = C / CCR.
 * `FCDecoder` (vehicle node): alpha x ConvTranspose2d(c, c, 4, 2, 1, no bias) (SD), then the channel
   decompressor CD = [Conv3x3+BN(eps 1e-3, mom 0.01)+ReLU] x 2 back to C channels: f^S' (B, C, H/4, W/4).
-Together: 38,431 parameters at C=64, CCR 64, SCR 4 (§11).
+Together: 38,431 parameters at C=64, CCR 64, SCR 4 (docs/model.md#parameter-counts).
 """
 from __future__ import annotations
 

@@ -3,7 +3,7 @@
 A preset is a short override of the defaults; a variant switches modules off as in the paper's
 ablation. `resolve(preset, variant, **overrides)` is the one place both are read. The resolved config
 is stored in every checkpoint (`asdict`) and rebuilt with `ModelConfig.from_dict`, which rejects
-unknown keys. Sources: spec/emiff_model.md (§ numbers in the comments).
+unknown keys. Sources: docs/model.md (the sections named in the comments).
 
 Module switches (`fc`, `mfc`, `mfs`, `ccm`, `infra_scales`, `bev_fusion`) are plain fields: a variant is a
 named set of them (VARIANT_SWITCHES, the paper's ablation rows mapped to the official detectors in
@@ -44,26 +44,26 @@ def _log4(scr: int) -> int:
 class ModelConfig:
     preset: str = "paper"
     variant: str = "emiff"
-    # -- 2D part (§2): ResNet + FPN per side, separate weights
+    # -- 2D part (docs/model.md#backbones-and-fpn): ResNet + FPN per side, separate weights
     depth: int = 50                      # ResNet depth: 18, 34, 50, 101
-    frozen_stages: int = 1               # stem + layer1 frozen (§2); 0: stem only, -1: nothing (mmdet's meaning)
-    norm_eval: bool = True               # every backbone BN in eval mode with frozen affine params (§2)
+    frozen_stages: int = 1               # stem + layer1 frozen (docs/model.md#backbones-and-fpn); 0: stem only, -1: nothing (mmdet's meaning)
+    norm_eval: bool = True               # every backbone BN in eval mode with frozen affine params (docs/model.md#backbones-and-fpn)
     channels: int = 64                   # FPN output channels C (`_dim_`)
-    # -- input (§1): test resize keeps the aspect ratio to fit (W, H), then pads bottom/right
+    # -- input (docs/model.md#input-and-schedule): test resize keeps the aspect ratio to fit (W, H), then pads bottom/right
     image_size: tuple[int, int] = (960, 540)
     train_scales: tuple[tuple[int, int], tuple[int, int]] = ((912, 513), (1008, 567))  # 'range' mode
     pad_divisor: int = 32
-    # -- FC (§3): c = channels / ccr channels, spatial down layers alpha = log4(scr)
+    # -- FC (docs/model.md#fc-feature-compressor): c = channels / ccr channels, spatial down layers alpha = log4(scr)
     ccr: int = 64
     scr: int = 4
-    # -- CCM (§5)
+    # -- CCM (docs/model.md#ccm)
     ccm_mid_channels: int = 64
-    # -- voxel grid (§6), in vehicle_lidar: x has n_voxels[0] bins over [x0, x1], and so on
+    # -- voxel grid (docs/model.md#voxel-fusion), in vehicle_lidar: x has n_voxels[0] bins over [x0, x1], and so on
     point_cloud_range: tuple[float, float, float, float, float, float] = (0.0, -39.68, -3.08, 92.16, 39.68, 0.76)
-    n_voxels: tuple[int, int, int] = (248, 288, 12)   # (X, Y, Z): the official code's swapped counts (§6, §12)
-    # -- 3D neck (§7): OutdoorImVoxelNeck(channels -> neck_channels); z must reach 1 after 2 stride-2 convs
+    n_voxels: tuple[int, int, int] = (248, 288, 12)   # (X, Y, Z): the official code's swapped counts (docs/model.md#voxel-fusion, docs/model.md#quirks-kept-on-purpose)
+    # -- 3D neck (docs/model.md#3d-neck-head-and-losses): OutdoorImVoxelNeck(channels -> neck_channels); z must reach 1 after 2 stride-2 convs
     neck_channels: int = 256
-    # -- head (§7)
+    # -- head (docs/model.md#3d-neck-head-and-losses)
     anchor_size: tuple[float, float, float] = (3.9, 1.6, 1.56)   # (l, w, h) in our layout (x_size=l, yaw=θ)
     anchor_bottom_z: float = -1.78
     anchor_rotations: tuple[float, ...] = (0.0, 1.57)
@@ -74,7 +74,7 @@ class ModelConfig:
     score_thr: float = 0.1
     nms_thr: float = 0.01
     max_num: int = 50
-    # -- fusion. The paper fuses with a plain mean (§6), which halves every voxel only one camera sees and
+    # -- fusion. The paper fuses with a plain mean (docs/model.md#voxel-fusion), which halves every voxel only one camera sees and
     # leaves the vehicle half without a principled input when no infrastructure feature arrives. With
     # mask_aware_fusion the mean runs over the views that see the voxel (in-image, in front of the camera);
     # infra_dropout drops the infrastructure view in training so the vehicle-only fallback is trained.
@@ -92,7 +92,7 @@ class ModelConfig:
     infra_scales: str = "rebuild"
     bev_fusion: bool = False             # EMIFF_BEV: one 3D neck per side, BEV maps averaged (not the voxels)
 
-    # ---- derived switches: read in this one place (§9)
+    # ---- derived switches: read in this one place (docs/model.md#variants)
     @property
     def use_vehicle(self) -> bool:
         return self.variant != "inf_only"
@@ -192,13 +192,13 @@ PRESETS: dict[str, dict] = {
     # when no infrastructure feature arrives: mask-aware fusion and infra dropout 0.1 in training.
     "paper_fallback": dict(mask_aware_fusion=True, infra_dropout=0.1),
     # Same architecture, smaller: R18 and C=32 (the FC still sends c=1 channel, CCR 32); images at 1/6 of
-    # DAIR's 1920x1080 (320x180, padded 320x192), train scales +-5% as in the paper's 'range' (§1); a
+    # DAIR's 1920x1080 (320x180, padded 320x192), train scales +-5% as in the paper's 'range' (docs/model.md#input-and-schedule); a
     # 93x108x4 grid over the paper's range (0.99 x 0.73 x 0.96 m cells; z 4 -> 2 -> 1, so the neck's last conv
     # has kz=1) and a 32-channel BEV. The BEV cell is fine enough that every car's best anchor reaches the
     # assigner's min_pos_iou 0.45 (a 62x72 grid left many cars without a positive anchor), at ~2.2 s per
     # batch-2 training step on 2 idle cores (62x72: ~1.8 s). `emiff model --preset lite` prints the MACs.
     # The backbones train from scratch here (no ImageNet weights are downloaded), so nothing is frozen and
-    # the backbone BNs train (frozen_stages=-1, norm_eval=False); the paper freezes a pretrained stem (§2).
+    # the backbone BNs train (frozen_stages=-1, norm_eval=False); the paper freezes a pretrained stem (docs/model.md#backbones-and-fpn).
     "lite": dict(depth=18, frozen_stages=-1, norm_eval=False, channels=32,
                  image_size=(320, 180), train_scales=((304, 171), (336, 189)),
                  n_voxels=(93, 108, 4), neck_channels=32, ccm_mid_channels=32, ccr=32,

@@ -1,4 +1,4 @@
-"""DCNv1 in pure PyTorch (spec/emiff_model.md §4: mmcv `DeformConv2dPack`, deform_groups 1, no bias).
+"""DCNv1 in pure PyTorch (docs/model.md#mca-mfc-and-mfs: mmcv `DeformConv2dPack`, deform_groups 1, no bias).
 
 The maths is `deform_conv2d`: for every output pixel and kernel tap k = (i, j) the input is sampled
 bilinearly at p = p0 + (i, j) * dilation + offset_k, where the offset channels are interleaved
@@ -8,7 +8,7 @@ g = (2p + 1) / size - 1. The sampled columns are then contracted with the weight
 input, the offsets and the weight come from autograd (grid_sample differentiates its grid).
 
 `DeformConv2d` is the thin module: its offsets come from an internal Conv2d(C_in -> 2*k*k, same
-stride/padding, with bias) that is zero-initialised, so training starts from a plain conv (§4).
+stride/padding, with bias) that is zero-initialised, so training starts from a plain conv (docs/model.md#mca-mfc-and-mfs).
 """
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ class DeformConv2d(nn.Module):
         bound = 1.0 / math.sqrt(c_in * kernel_size * kernel_size)
         nn.init.uniform_(self.weight, -bound, bound)
         self.conv_offset = nn.Conv2d(c_in, 2 * kernel_size * kernel_size, kernel_size, stride, padding, dilation)
-        nn.init.zeros_(self.conv_offset.weight)    # §4: zero-initialised offsets
+        nn.init.zeros_(self.conv_offset.weight)    # docs/model.md#mca-mfc-and-mfs: zero-initialised offsets
         nn.init.zeros_(self.conv_offset.bias)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -68,7 +68,7 @@ class DeformConv2d(nn.Module):
 
 
 class DeformConvBlock(nn.Module):
-    """`DeformConv` of §4: DeformConv2d(C, C, 3, no bias) -> BN(C, momentum 0.1) -> ReLU."""
+    """`DeformConv` of docs/model.md#mca-mfc-and-mfs: DeformConv2d(C, C, 3, no bias) -> BN(C, momentum 0.1) -> ReLU."""
 
     def __init__(self, channels: int):
         super().__init__()

@@ -1,10 +1,10 @@
-"""Training composition: InfraHalf + the link + VehicleHalf in one module (STYLE.md "one small file joins them").
+"""Training composition: InfraHalf + the link + VehicleHalf in one module (docs/architecture.md#conventions).
 
 The state dict keys are `infra.*` and `vehicle.*`, so each node loads its half from one training
 checkpoint (`split_state_dict`). `wire` simulates what crossing the link does to f_T (codec's
 wire_sim: fp16 rounding or int8 quantisation, straight-through in the backward pass), so a model can be
 trained for the dtype it will be deployed with; None or "fp32" (msg_codec.quantize.WireSetting) is the
-paper's setting (§3).
+paper's setting (docs/model.md#fc-feature-compressor).
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from .wire_sim import simulate_wire
 @dataclass
 class PairBatch:
     """The model's input. emiff_core.data.pipeline.Batch has the same attribute names and works as it is."""
-    veh_img: Tensor | None            # (B, 3, H_pad, W_pad), normalised, padded (§1)
+    veh_img: Tensor | None            # (B, 3, H_pad, W_pad), normalised, padded (docs/model.md#input-and-schedule)
     inf_img: Tensor | None            # (B, 3, H_pad_i, W_pad_i)
     veh: ViewBatch | None
     inf: ViewBatch | None

@@ -1,12 +1,12 @@
-"""FPN neck (spec/emiff_model.md §2): mmdet FPN(in_channels, out C, num_outs 4, no extra convs).
+"""FPN neck (docs/model.md#backbones-and-fpn): mmdet FPN(in_channels, out C, num_outs 4, no extra convs).
 
 1x1 lateral convs and 3x3 output convs, both with bias and without norm or activation; the top-down
 path adds the nearest-upsampled coarser lateral (upsampled to the finer map's size, as mmdet does);
 Xavier-uniform init, zero bias. Output strides 4/8/16/32.
 
-The infrastructure side uses P2 only (§2); `p2_only=True` computes just that (the full top-down path but only
+The infrastructure side uses P2 only (docs/model.md#backbones-and-fpn); `p2_only=True` computes just that (the full top-down path but only
 the first output conv). fpn_convs 1-3 still exist there, so the parameter count and the checkpoint
-layout stay those of the official model (§11).
+layout stay those of the official model (docs/model.md#parameter-counts).
 """
 from __future__ import annotations
 

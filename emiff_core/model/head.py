@@ -1,4 +1,4 @@
-"""Anchor3DHead (spec/emiff_model.md §7): three 1x1 convs on the BEV map, training targets and losses,
+"""Anchor3DHead (docs/model.md#3d-neck-head-and-losses): three 1x1 convs on the BEV map, training targets and losses,
 and test-time decoding (top-k, score threshold, rotated BEV NMS, direction bin).
 
 Anchor flat order is (Y, X, A) (anchors.py); the conv outputs are permuted to (B, Y, X, A, ...) to match.
@@ -113,7 +113,7 @@ class AnchorHead(nn.Module):
 
     @torch.no_grad()
     def predict(self, out: HeadOutput) -> list[Detections]:
-        """test_cfg (§7): top nms_pre by score, score > score_thr, rotated NMS at nms_thr, max_num, yaw from dir."""
+        """test_cfg (docs/model.md#3d-neck-head-and-losses): top nms_pre by score, score > score_thr, rotated NMS at nms_thr, max_num, yaw from dir."""
         cls, reg, dr = self._flat(out)
         with full_precision(cls.device):      # decoding in float32, NMS in float64, under any autocast
             return [self._predict_one(cls[b], reg[b], dr[b]) for b in range(cls.shape[0])]

@@ -1,8 +1,8 @@
-"""The infrastructure half: what `emiff_infra_node` runs (ARCHITECTURE.md §1).
+"""The infrastructure half: what `emiff_infra_node` runs (docs/architecture.md#processes).
 
-backbone_i (ResNet) -> neck_i P2 only (spec/emiff_model.md §2) -> FC encoder (§3). Its output f_T is the
+backbone_i (ResNet) -> neck_i P2 only (docs/model.md#backbones-and-fpn) -> FC encoder (docs/model.md#fc-feature-compressor). Its output f_T is the
 tensor that crosses the link: (B, c, H/4/2^alpha, W/4/2^alpha), c = C/CCR; [1, 1, 68, 120] = 32,640 B
-fp32 for the paper preset. Variants without FC (EMIFF_B, §9) send P2 itself, (B, C, H/4, W/4).
+fp32 for the paper preset. Variants without FC (EMIFF_B, docs/model.md#variants) send P2 itself, (B, C, H/4, W/4).
 With `infra_scales='fpn'` (emiff_ccm = VICFuser_Voxel_MS_CCM) the infra runs MFC_i on its 4 FPN levels and
 sends their mean (B, C, H/4, W/4): the official model averages them anyway, so the split is exact.
 It shares no module object with the vehicle half.

@@ -1,4 +1,4 @@
-"""Head losses (spec/emiff_model.md §7), each a sum over anchors divided by num_pos.
+"""Head losses (docs/model.md#3d-neck-head-and-losses), each a sum over anchors divided by num_pos.
 
 cls: sigmoid focal loss (γ 2, α 0.25, weight 1) over positives and negatives (ignored anchors weight 0);
 bbox: SmoothL1 (β 1/9, weight 2) on positives, the yaw channel replaced by the sin-difference;

@@ -1,9 +1,9 @@
-"""MCA = MFC + MFS (spec/emiff_model.md §4).
+"""MCA = MFC + MFS (docs/model.md#mca-mfc-and-mfs).
 
 * MFC (`DCN_Up_Conv_List`), one instance per side with its own weights: for scale l = 0..3 a DCNv1 block
   (dcn.py) at the level's resolution, then `UpConv(l)`: one double_conv for l = 0, else l x [bilinear
   x2 upsample (align_corners=True), double_conv]. Every output is at stride 4: (B, C, H/4, W/4).
-  708,296 parameters at C=64 (§11).
+  708,296 parameters at C=64 (docs/model.md#parameter-counts).
 * MFS: scale attention without learned projections: q = GAP(f_veh), k_m = GAP(f^m),
   w = softmax_m(q . k_m / sqrt(C)), f_inf = sum_m w_m f^m (the raw features are the values).
 """
@@ -24,7 +24,7 @@ def double_conv(c: int) -> nn.Sequential:
 
 
 class Upsample2x(nn.Module):
-    """Bilinear x2 with align_corners=True (§4); a module so the summary lists it."""
+    """Bilinear x2 with align_corners=True (docs/model.md#mca-mfc-and-mfs); a module so the summary lists it."""
 
     def forward(self, x: Tensor) -> Tensor:
         return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=True)
@@ -59,12 +59,12 @@ class MFC(nn.Module):
         size = outs[0].shape[2:]
         if any(o.shape[2:] != size for o in outs):
             raise ValueError(f"MFC: upsampled scales {[tuple(o.shape[2:]) for o in outs]} differ; the padded "
-                             "image size must be a multiple of 32 (pad_divisor, §1)")
+                             "image size must be a multiple of 32 (pad_divisor, docs/model.md#input-and-schedule)")
         return outs
 
 
 def mfs(f_veh: Tensor, feats: list[Tensor]) -> Tensor:
-    """Scale attention (§4). f_veh (Tensor[B, C, H, W]), feats 4 x Tensor[B, C, H, W] -> Tensor[B, C, H, W]."""
+    """Scale attention (docs/model.md#mca-mfc-and-mfs). f_veh (Tensor[B, C, H, W]), feats 4 x Tensor[B, C, H, W] -> Tensor[B, C, H, W]."""
     B, C = f_veh.shape[:2]
     stack = torch.stack(feats, dim=1)                                   # (B, M, C, H, W)
     q = f_veh.mean(dim=(2, 3))                                          # (B, C)

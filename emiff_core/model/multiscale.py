@@ -1,8 +1,8 @@
-"""Multi-scale regeneration on the receiver side (spec/emiff_model.md §3, `MultiScaleBlock`).
+"""Multi-scale regeneration on the receiver side (docs/model.md#fc-feature-compressor, `MultiScaleBlock`).
 
 The infrastructure sends one stride-4 map; the vehicle rebuilds a 4-level pyramid from the decoded
 f^S': x0 = [Conv3x3+BN+ReLU] x 2, and x_{l+1} = [Conv3x3 s2+BN+ReLU, Conv3x3+BN+ReLU](x_l), each level
-with its own weights (convs with bias, default BN). 296,448 parameters at C=64 (§11).
+with its own weights (convs with bias, default BN). 296,448 parameters at C=64 (docs/model.md#parameter-counts).
 """
 from __future__ import annotations
 

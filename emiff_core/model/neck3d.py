@@ -1,4 +1,4 @@
-"""3D neck: OutdoorImVoxelNeck (spec/emiff_model.md §7), fused volume -> BEV map.
+"""3D neck: OutdoorImVoxelNeck (docs/model.md#3d-neck-head-and-losses), fused volume -> BEV map.
 
 Res(C) -> Conv(C -> out/2, stride (1,1,2)) -> Res(out/2) -> Conv(out/2 -> out, stride (1,1,2)) -> Res(out)
 -> Conv(out -> out, kernel (3,3,kz), pad (1,1,0)), every conv without bias, followed by BN3d + ReLU.

@@ -1,4 +1,4 @@
-"""Greedy rotated NMS in BEV (spec/emiff_model.md §7 test_cfg use_rotate_nms), numpy.
+"""Greedy rotated NMS in BEV (docs/model.md#3d-neck-head-and-losses test_cfg use_rotate_nms), numpy.
 
 Boxes are visited by descending score; a box is kept unless its BEV polygon IoU with an already kept
 box is > iou_thr (strictly greater, as mmcv nms_rotated). The IoU is the exact rotated-rectangle

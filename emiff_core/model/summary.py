@@ -10,7 +10,7 @@ upsampling, additions, activations, the head's decoding and NMS.
 
 params_2d is the image part (both backbones and FPNs, FC, multi-scale block, MFC, CCM: everything but
 the 3D neck and head); params_2d_paper is the paper's way of counting it, without the DCN main
-weights, which mmcv's counter skips (spec/emiff_model.md §11).
+weights, which mmcv's counter skips (docs/model.md#parameter-counts).
 """
 from __future__ import annotations
 
@@ -26,12 +26,12 @@ from .dcn import DeformConv2d
 from .detector import EmiffDetector, PairBatch
 from .views import ViewBatch
 
-STORED_WH = (1920, 1080)   # DAIR-V2X-C image size; image_size is the keep-ratio resize target (§1)
+STORED_WH = (1920, 1080)   # DAIR-V2X-C image size; image_size is the keep-ratio resize target (docs/model.md#input-and-schedule)
 
 
 def input_geometry(cfg: ModelConfig, stored_wh: tuple[int, int] = STORED_WH
                    ) -> tuple[float, tuple[int, int], tuple[int, int]]:
-    """-> (scale, resized (w, h), padded (H_pad, W_pad)) for a stored image of stored_wh (§1 test resize)."""
+    """-> (scale, resized (w, h), padded (H_pad, W_pad)) for a stored image of stored_wh (docs/model.md#input-and-schedule test resize)."""
     W, H = cfg.image_size
     s = min(W / stored_wh[0], H / stored_wh[1])
     w, h = int(stored_wh[0] * s + 0.5), int(stored_wh[1] * s + 0.5)

@@ -1,15 +1,15 @@
-"""The vehicle half: what `emiff_vehicle_node` runs (ARCHITECTURE.md §1, spec/emiff_model.md §2-§7).
+"""The vehicle half: what `emiff_vehicle_node` runs (docs/architecture.md#processes, docs/model.md).
 
-Vehicle path: backbone_v + neck_v (4 levels) -> MFC_v -> mean over scales = f_veh (§4).
-Infra path (from the received f_T): FC decoder (§3) -> MultiScaleBlock -> MFC_i -> MFS with q = GAP(f_veh)
-= f_inf (§4). Then CCM on both (§5), point-sampling of each side into the voxel grid, fusion (§6), 3D neck,
-anchor head (§7).
+Vehicle path: backbone_v + neck_v (4 levels) -> MFC_v -> mean over scales = f_veh (docs/model.md#mca-mfc-and-mfs).
+Infra path (from the received f_T): FC decoder (docs/model.md#fc-feature-compressor) -> MultiScaleBlock -> MFC_i -> MFS with q = GAP(f_veh)
+= f_inf (docs/model.md#mca-mfc-and-mfs). Then CCM on both (docs/model.md#ccm), point-sampling of each side into the voxel grid, fusion (docs/model.md#voxel-fusion), 3D neck,
+anchor head (docs/model.md#3d-neck-head-and-losses).
 Which modules run is read from the config's switches (fc, mfc, mfs, ccm, infra_scales,
 bev_fusion; config.py maps the variants): EMIFF_B has P2 on both sides, no MCA/CCM/FC; veh_only no infra
 path; inf_only the infra path only, scales averaged (EMIFF_Inf has no vehicle query); emiff_bev runs
 one 3D neck per side and averages the BEV maps (VICFuser_BEV_MSCA_C_CCM).
 
-Vehicle-only fallback (a deviation from the paper, which fuses with a plain mean, §6): when no infra
+Vehicle-only fallback (a deviation from the paper, which fuses with a plain mean, docs/model.md#voxel-fusion): when no infra
 feature is there (`f_T=None`) or a frame's `infra_valid` is False, its infra view is removed. With
 `cfg.mask_aware_fusion` the fusion is a mean over the views that see each voxel, so a vehicle-only frame
 gets exactly its vehicle volume; without it the missing view counts as zeros, as the plain mean of the
@@ -50,21 +50,21 @@ class VehicleHalf(nn.Module):
             self.decoder = FCDecoder(C, cfg.fc_channels, cfg.fc_layers) if cfg.use_fc else None
             self.ms_block = MultiScaleBlock(C) if cfg.use_ms_block else None
             self.mfc_i = MFC(C) if cfg.use_ms_block else None
-        self.ccm = CCM(C, cfg.ccm_mid_channels) if cfg.use_ccm else None   # one module, both cameras (§5)
+        self.ccm = CCM(C, cfg.ccm_mid_channels) if cfg.use_ccm else None   # one module, both cameras (docs/model.md#ccm)
         self.neck3d = ImVoxelNeck(C, cfg.neck_channels, cfg.n_voxels[2])
         # EMIFF_BEV: the infra volume gets its own 3D neck (neck_3d_i); neck3d is the vehicle's (neck_3d_v)
         self.neck3d_i = ImVoxelNeck(C, cfg.neck_channels, cfg.n_voxels[2]) if cfg.bev_fusion else None
         self.head = AnchorHead(cfg)
 
     def vehicle_feature(self, img_v: Tensor) -> Tensor:
-        """(B, 3, H, W) -> f_veh (B, C, H/4, W/4): mean over scales of MFC_v (§4), or P2 for EMIFF_B."""
+        """(B, 3, H, W) -> f_veh (B, C, H/4, W/4): mean over scales of MFC_v (docs/model.md#mca-mfc-and-mfs), or P2 for EMIFF_B."""
         feats = self.backbone(img_v)
         if self.mfc_v is None:
             return self.neck(feats, p2_only=True)                               # (B, C, H/4, W/4)
         return torch.stack(self.mfc_v(self.neck(feats)), 0).mean(0)  # (B, C, H/4, W/4)
 
     def infra_feature(self, f_T: Tensor, f_veh: Tensor | None) -> Tensor:
-        """f_T (B, c, h, w) -> f_inf (B, C, H/4, W/4): decode, rebuild scales, MFC_i, MFS (§3, §4)."""
+        """f_T (B, c, h, w) -> f_inf (B, C, H/4, W/4): decode, rebuild scales, MFC_i, MFS (docs/model.md#fc-feature-compressor, docs/model.md#mca-mfc-and-mfs)."""
         x = f_T if self.decoder is None else self.decoder(f_T)       # (B, C, H/4, W/4)
         if self.mfc_i is None:
             return x
@@ -105,7 +105,7 @@ class VehicleHalf(nn.Module):
 
     def fuse(self, f_veh: Tensor | None, view_v: ViewBatch | None, f_inf: Tensor | None,
              view_i: ViewBatch | None, infra_valid: Tensor | None) -> Tensor:
-        """Point-sample each side and fuse (§6): (B, C, X, Y, Z); with bev_fusion the BEV map (B, C3, Y, X)."""
+        """Point-sample each side and fuse (docs/model.md#voxel-fusion): (B, C, X, Y, Z); with bev_fusion the BEV map (B, C3, Y, X)."""
         if self.neck3d_i is not None:
             return self.fuse_bev(f_veh, view_v, f_inf, view_i, infra_valid)
         if (f_veh is not None and f_inf is not None and not self.cfg.mask_aware_fusion
@@ -152,5 +152,5 @@ class VehicleHalf(nn.Module):
     @torch.no_grad()
     def predict(self, img_v: Tensor | None, view_v: ViewBatch | None, f_T: Tensor | None = None,
                 view_i: ViewBatch | None = None, infra_valid: Tensor | None = None):
-        """Boxes per frame (list of Detections) in vehicle_lidar, after rotated NMS (§7)."""
+        """Boxes per frame (list of Detections) in vehicle_lidar, after rotated NMS (docs/model.md#3d-neck-head-and-losses)."""
         return self.head.predict(self.forward(img_v, view_v, f_T, view_i, infra_valid))

@@ -19,10 +19,10 @@ class ViewBatch:
     K       (B, 3, 3)  intrinsics of the image as stored (before resize), float32
     E       (B, 4, 4)  vehicle_lidar -> this camera, float32
     scale   (B, 2)     (sw, sh) resize factors applied to the stored image
-    flip    (B,)       bool: the resized image was flipped horizontally (training augmentation, §1);
+    flip    (B,)       bool: the resized image was flipped horizontally (training augmentation, docs/model.md#input-and-schedule);
                        the GT boxes of a flipped frame are mirrored (y -> -y, yaw -> -yaw)
-    img_w   (B,)       resized, unpadded image width in pixels (flip maps u -> img_w - u, §6)
-    pad_hw  (H_pad, W_pad) padded batch image size: the grid_sample normaliser (§6 step 4)
+    img_w   (B,)       resized, unpadded image width in pixels (flip maps u -> img_w - u, docs/model.md#voxel-fusion)
+    pad_hw  (H_pad, W_pad) padded batch image size: the grid_sample normaliser (docs/model.md#voxel-fusion step 4)
     """
     K: Tensor
     E: Tensor

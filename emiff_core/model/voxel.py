@@ -1,9 +1,9 @@
-"""Point-sampling voxel fusion (spec/emiff_model.md §6).
+"""Point-sampling voxel fusion (docs/model.md#voxel-fusion).
 
 Every voxel centre of a fixed grid in `vehicle_lidar` is projected into each camera with K·E, the
 image feature at that pixel is fetched (nearest, zeros outside), and the per-view volumes are averaged.
 
-Quirks of the official code kept on purpose (§6, §12):
+Quirks of the official code kept on purpose (docs/model.md#voxel-fusion, docs/model.md#quirks-kept-on-purpose):
   * x has n_voxels[0] bins over [x0, x1], y n_voxels[1] over [y0, y1], z n_voxels[2] over [z0, z1]
     (the paper's 248 x 288 x 12, "swapped" versus the nominal voxel size, but self-consistent);
   * pixel coordinates are normalised by the PADDED image size, not the feature map size, and
@@ -35,7 +35,7 @@ def bin_midpoints(lo: float, hi: float, n: int, device, dtype) -> Tensor:
 
 def voxel_centers(cfg: ModelConfig, device: torch.device | str | None = None,
                   dtype: torch.dtype = torch.float32) -> Tensor:
-    """Voxel centres in vehicle_lidar, (N, 3) with N = X*Y*Z, ordered z-major, then y, then x (§6).
+    """Voxel centres in vehicle_lidar, (N, 3) with N = X*Y*Z, ordered z-major, then y, then x (docs/model.md#voxel-fusion).
 
     Index of voxel (ix, iy, iz) is (iz * Y + iy) * X + ix.
     """
@@ -65,7 +65,7 @@ def _check_view(feat: Tensor, view: ViewBatch) -> None:
 def project_centers(points: Tensor, view: ViewBatch) -> tuple[Tensor, Tensor, Tensor]:
     """Vehicle-lidar points (N, 3) -> pixel (u, v) in the resized, possibly flipped image, and depth.
 
-    Returns u (B, N), v (B, N), depth (B, N), following §6 steps 1-3.
+    Returns u (B, N), v (B, N), depth (B, N), following docs/model.md#voxel-fusion steps 1-3.
     """
     B = view.K.shape[0]
     dtype = points.dtype
@@ -101,7 +101,7 @@ def sampling_grid(view: ViewBatch, cfg: ModelConfig, dtype: torch.dtype = torch.
 
 
 def sample_view(feat: Tensor, view: ViewBatch, cfg: ModelConfig) -> tuple[Tensor, Tensor]:
-    """Sample one side's image features at every voxel centre (§6).
+    """Sample one side's image features at every voxel centre (docs/model.md#voxel-fusion).
 
     feat (Tensor[B, C, h, w]): the side's stride-4 feature map of the padded image.
     Returns vol (Tensor[B, C, X, Y, Z]) and mask (Tensor[B, 1, X, Y, Z], feat's dtype, 1 where the voxel
@@ -158,7 +158,7 @@ def fuse_volumes(vols: list[Tensor], masks: list[Tensor], mask_aware: bool,
                  n_views: int | None = None) -> Tensor:
     """Fuse the per-view volumes (each Tensor[B, C, X, Y, Z]) into one (B, C, X, Y, Z).
 
-    Paper (mask_aware=False, §6): plain mean sum(vols) / n_views, n_views defaulting to len(vols). Pass
+    Paper (mask_aware=False, docs/model.md#voxel-fusion): plain mean sum(vols) / n_views, n_views defaulting to len(vols). Pass
     n_views=2 with only the vehicle volume to keep the paper's scaling when the infrastructure view is
     missing (a voxel only the vehicle sees is then halved, as it always was in training).
     mask_aware=True: sum(vol * mask) / max(sum(mask), 1), i.e. the mean over the views that see the voxel;

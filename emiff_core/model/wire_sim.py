@@ -1,4 +1,4 @@
-"""What crossing the link does to f_T, in torch, for training (ARCHITECTURE.md §3 "The feature frame").
+"""What crossing the link does to f_T, in torch, for training (docs/architecture.md#the-feature-frame).
 
 The torch twin of msg_codec/quantize.py (which this package may not import): the same float32 operations in the
 same order, so `simulate_wire` equals msg_codec's encode + decode bit for bit (tests/codec/test_quantize.py).

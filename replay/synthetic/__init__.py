@@ -2,7 +2,7 @@
 emiff_cli/sample_cmd.py).
 
 scene.py (world, traffic via traffic.py, rigs, timing) -> render.py (+ ground.py) -> labels.py, pcd.py ->
-layout.py (the released file layout and schemas, spec/dair_v2x.md §1-§4).
+layout.py (the released file layout and schemas, docs/architecture.md#the-dair-v2x-c-folder).
 """
 from replay.synthetic.dataset import generate
 from replay.synthetic.render import render_view

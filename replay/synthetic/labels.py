@@ -1,4 +1,4 @@
-"""Label dicts in the DAIR-V2X-C schemas (spec/dair_v2x.md §2), computed from the scene and the pixels.
+"""Label dicts in the DAIR-V2X-C schemas (docs/architecture.md#the-dair-v2x-c-folder), computed from the scene and the pixels.
 
 3D numbers are exact (boxes at the label's own timestamp, mapped through the same poses the calibration
 files are written from). 2D numbers come from the rendered view: `2d_box` is the projected box clipped to
@@ -80,7 +80,7 @@ def boxes_in(T_sensor_L: np.ndarray, boxes_L: np.ndarray) -> np.ndarray:
 
 def coop_label(kind: str, box_L: np.ndarray, T_world_L: np.ndarray, stats: dict | None,
                T_cam_L: np.ndarray, delta) -> dict:
-    """One object of cooperative/label_world: world_8_points (the only 3D field the toolkit trusts, §2)
+    """One object of cooperative/label_world: world_8_points (the only 3D field the toolkit trusts, docs/architecture.md#the-dair-v2x-c-folder)
     plus 3d_location / rotation of the same box in world and the vehicle-image 2D fields."""
     w8 = transform_points(T_world_L, corners_dair(box_L)[0])                      # (8,3) DAIR order
     lab = single_label(kind, boxes_from_dair_corners(w8[None])[0], stats, T_cam_L @ np.linalg.inv(T_world_L))

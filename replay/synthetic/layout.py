@@ -1,4 +1,4 @@
-"""Writes a synthetic data set in the released DAIR-V2X-C layout and schemas (spec/dair_v2x.md §1-§4, §8).
+"""Writes a synthetic data set in the released DAIR-V2X-C layout and schemas (docs/architecture.md#the-dair-v2x-c-folder, docs/dataset.md#vic-async-k-which-batch-range).
 
 One scene = one batch: `write_scene` renders and writes every file of its frames and returns their
 data_info entries; `write_dataset` runs the scenes (in worker processes if asked: each scene depends only
@@ -72,7 +72,7 @@ def _num(x: float, nd: int) -> float:
 
 
 def _rt(T: np.ndarray) -> dict:
-    """rotation 3x3 nested, translation 3x1 nested (§2)."""
+    """rotation 3x3 nested, translation 3x1 nested (docs/architecture.md#the-dair-v2x-c-folder)."""
     return {"rotation": [[_num(v, 10) for v in row] for row in T[:3, :3]],
             "translation": [[_num(v, 6)] for v in T[:3, 3]]}
 
@@ -114,7 +114,7 @@ def _vehicle_files(root: Path, scene: Scene, k: int, vid: str, ids: np.ndarray, 
     l2n = _rt(scene.T_novatel_lidar)
     _dump(side / f"calib/lidar_to_novatel/{vid}.json", quirks.lidar_to_novatel(l2n) if release else {"transform": l2n})
     _dump(side / f"calib/novatel_to_world/{vid}.json", _rt(T_world_novatel))
-    # label/camera: cars whose box projects into the image, at the image time (§2)
+    # label/camera: cars whose box projects into the image, at the image time (docs/architecture.md#the-dair-v2x-c-folder)
     others = list(range(1, len(scene.cars)))
     stats = _stats_of(scene, k, "vehicle", others, t_img, ids)
     seen = [i for i in others if stats[i] is not None and np.hypot(*scene.cars_in_lidar(k)[i, :2]) < 150]
@@ -135,7 +135,7 @@ def _vehicle_files(root: Path, scene: Scene, k: int, vid: str, ids: np.ndarray, 
 
 
 def _infra_files(root: Path, scene: Scene, k: int, iid: str, ids: np.ndarray, release: bool) -> None:
-    """Calibration (true pose minus the system error offset, §3), labels and point cloud of infra frame k."""
+    """Calibration (true pose minus the system error offset, docs/architecture.md#frames-and-calibration), labels and point cloud of infra frame k."""
     side = root / INF
     t_img, t_pcd = scene.t_s(scene.inf_image_us[k]), scene.t_s(scene.inf_pcd_us[k])
     cam, delta = scene.inf_cam, scene.deltas[k]
@@ -185,7 +185,7 @@ def _coop_labels(scene: Scene, k: int, ids: np.ndarray, release: bool) -> list[d
 
 def _infos(scene: Scene, k: int, vid: str, iid: str, vids: list[str], iids: list[str],
            release: bool) -> tuple[dict, dict, dict]:
-    """The data_info entries of pair k (§1): every value a string, paths relative to the side folder."""
+    """The data_info entries of pair k (docs/architecture.md#the-dair-v2x-c-folder): every value a string, paths relative to the side folder."""
     common = {"batch_id": str(scene.index), "intersection_loc": f"yizhuang{scene.intersection + 1:02d}"}
     veh = {"image_path": f"image/{vid}.jpg", "image_timestamp": str(int(scene.veh_image_us[k])),
            "pointcloud_path": f"velodyne/{vid}.pcd", "pointcloud_timestamp": str(int(scene.veh_pcd_us[k])),
@@ -243,7 +243,7 @@ def make_dirs(root: Path) -> None:
 
 
 def split_batches(n_scenes: int, seed: int) -> dict[str, list[int]]:
-    """Batches -> train/val/test (70/20/10 %, by batch so no scene is in two splits, §4)."""
+    """Batches -> train/val/test (70/20/10 %, by batch so no scene is in two splits, docs/architecture.md#the-dair-v2x-c-folder)."""
     perm = [int(i) for i in np.random.default_rng([seed, 4]).permutation(n_scenes)]
     n_val = max(1, round(SPLIT_FRACTIONS[1] * n_scenes)) if n_scenes >= 2 else 0
     n_test = round(SPLIT_FRACTIONS[2] * n_scenes) if n_scenes >= 3 else 0

@@ -1,6 +1,6 @@
 """Coarse synthetic LiDAR sweeps (ground plane + car boxes, ray cast) and a binary PCD writer.
 
-The toolkit reads PCD fields x, y, z, intensity (spec/dair_v2x.md §1); these files exist so that every
+The toolkit reads PCD fields x, y, z, intensity (docs/architecture.md#the-dair-v2x-c-folder); these files exist so that every
 `pointcloud_path` in the data_info files points at a valid cloud, not to train LiDAR models on.
 """
 from __future__ import annotations

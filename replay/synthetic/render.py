@@ -1,6 +1,6 @@
 """Rasteriser for the synthetic scenes (numpy + OpenCV): ground by per-pixel ray casting, objects as
 Lambert-shaded cuboid parts in a z-buffer, with near-plane clipping, so perspective and occlusion are
-exact for the pinhole model the toolkit projects with (K only, no distortion: spec/dair_v2x.md §2).
+exact for the pinhole model the toolkit projects with (K only, no distortion: docs/architecture.md#the-dair-v2x-c-folder).
 
 `render_view(scene, k, side)` -> (BGR uint8 (H,W,3), instance ids int32 (H,W)); id = car index + 1
 (scene.cars order, ego = 1 appears only in the infrastructure view), 0 = ground, sky and clutter

@@ -2,11 +2,11 @@
 
 Frames (naming as in emiff_core/geometry/transforms.py, T_a_b maps b -> a):
   L             the intersection frame (replay/synthetic/traffic.py); T_world_L puts it in the DAIR world
-                frame, translations in the thousands of metres (spec/dair_v2x.md §2 novatel_to_world example).
+                frame, translations in the thousands of metres (docs/architecture.md#the-dair-v2x-c-folder novatel_to_world example).
   lidar         vehicle LiDAR: x forward, y left, z up, ~1.8 m above the ground (GT bottoms near z = -1.8).
   novatel       offset and slightly rotated from the LiDAR, so lidar_to_novatel ∘ novatel_to_world is exercised.
   vcam, icam    camera optical frames (x right, y down, z forward).
-  vlidar        infrastructure virtual LiDAR: origin on the pole, x-y parallel to the ground, z up (§1).
+  vlidar        infrastructure virtual LiDAR: origin on the pole, x-y parallel to the ground, z up (docs/architecture.md#the-dair-v2x-c-folder).
 All motion is linear in time, so the pose of everything at every timestamp is exact; the writer, the
 renderer and the tests all read it from here. The rigs are fixed per vehicle / per intersection, as in
 the real data; the vehicle's pose in L is taken at each vehicle *image* time (the calibration the toolkit
@@ -24,7 +24,7 @@ from replay.synthetic.traffic import ROAD_A_HALF_M, ROAD_B_HALF_M, SIDEWALK_M, C
 FULL_SIZE = (1920, 1080)
 FRAME_US = 100_000                       # 10 Hz vehicle frames
 N_INTERSECTIONS = 8                      # scenes share intersections, as DAIR-V2X-C batches do
-BASE_STAMP_US = 1_626_247_000_000_000    # July 2021, like the released timestamps (§1)
+BASE_STAMP_US = 1_626_247_000_000_000    # July 2021, like the released timestamps (docs/architecture.md#the-dair-v2x-c-folder)
 # optical axes in a body frame with x forward, y left, z up: z_opt = x, x_opt = -y, y_opt = -z
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
@@ -52,7 +52,7 @@ def euler(yaw: float, pitch: float, roll: float) -> np.ndarray:
 @dataclass(frozen=True)
 class Camera:
     K: np.ndarray        # (3,3) at the image size written
-    D: np.ndarray        # (5,) plumb_bob, written but never applied (the toolkit never undistorts, §2)
+    D: np.ndarray        # (5,) plumb_bob, written but never applied (the toolkit never undistorts, docs/architecture.md#the-dair-v2x-c-folder)
     width: int
     height: int
 
@@ -121,7 +121,7 @@ class Scene:
         """Car indices written to cooperative/label_world for vehicle frame k, in file order.
 
         Every car but the ego whose centre is within x in [-20, 120], |y| <= 60 m of the vehicle LiDAR:
-        a superset of the evaluation range (spec/dair_v2x.md §5.2), which filters it further.
+        a superset of the evaluation range (docs/evaluation.md#range-buckets), which filters it further.
         """
         p = self.cars_in_lidar(k)
         keep = (p[:, 0] >= -20) & (p[:, 0] <= 120) & (np.abs(p[:, 1]) <= 60)
@@ -129,7 +129,7 @@ class Scene:
 
 
 def _camera(rng, width: int, height: int, f_range: tuple[float, float]) -> Camera:
-    """DAIR-like intrinsics (fx ≈ fy ≈ 2180 at 1920x1080, §2), scaled to the written image size."""
+    """DAIR-like intrinsics (fx ≈ fy ≈ 2180 at 1920x1080, docs/architecture.md#the-dair-v2x-c-folder), scaled to the written image size."""
     sx, sy = width / FULL_SIZE[0], height / FULL_SIZE[1]
     fx = rng.uniform(*f_range)
     fy = fx * rng.uniform(0.995, 1.005)
@@ -192,7 +192,7 @@ def _statics(rng) -> list[Static]:
 
 
 def _stamps(rng, index: int, n: int) -> dict:
-    """Integer microsecond stamps (§1): 10 Hz frames, LiDAR clocks with their own phase, infra images
+    """Integer microsecond stamps (docs/architecture.md#the-dair-v2x-c-folder): 10 Hz frames, LiDAR clocks with their own phase, infra images
     tens of ms off the vehicle's (VIC-Sync), infra ids consecutive in time (each stamp later than the last)."""
     base = BASE_STAMP_US + index * 60_000_000 + int(rng.integers(0, 20_000_000))
     k = np.arange(n, dtype=np.int64) * FRAME_US

@@ -19,7 +19,7 @@ LANES_M = (1.75, 5.25)         # lane centres, |lateral offset|
 PARKING_M = 8.45               # parking strip centre on road A
 STOP_LINE_GAP_M = 5.0          # stop line this far outside the crossing road's edge (crosswalk before it)
 
-# DAIR-V2X car superclass (spec/dair_v2x.md §2): type -> (probability, (l, w, h) ranges in m)
+# DAIR-V2X car superclass (docs/architecture.md#the-dair-v2x-c-folder): type -> (probability, (l, w, h) ranges in m)
 KINDS = {
     "Car": (0.75, ((4.2, 4.9), (1.75, 1.9), (1.40, 1.60))),
     "Van": (0.12, ((4.8, 5.4), (1.90, 2.05), (1.90, 2.20))),

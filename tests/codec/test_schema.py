@@ -98,7 +98,7 @@ def test_structure_compressed_image():
 
 def test_marker_array_dependencies_once_each():
     names = re.findall(r"^MSG: (\S+)$", schema_text("visualization_msgs/msg/MarkerArray"), flags=re.M)
-    assert len(names) == len(set(names)) == 12                      # spec/ros2_from_pypi.md §6
+    assert len(names) == len(set(names)) == 12                      # docs/architecture.md#mcap
     for dep in ("visualization_msgs/Marker", "sensor_msgs/CompressedImage", "visualization_msgs/UVCoordinate",
                 "visualization_msgs/MeshFile", "std_msgs/Header", "builtin_interfaces/Duration"):
         assert dep in names

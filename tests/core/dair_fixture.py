@@ -1,4 +1,4 @@
-"""A small hand-made DAIR-V2X-C folder (spec/dair_v2x.md §1-§2) with known poses, for the reader tests.
+"""A small hand-made DAIR-V2X-C folder (docs/architecture.md#the-dair-v2x-c-folder) with known poses, for the reader tests.
 
 Three cooperative pairs, in this data_info order (deliberately not sorted):
   vehicle 000012 + infra 000205   infra 000205 has valid_batch_splits [0-50, 200-210], relative_error (1.25, -0.75);
@@ -124,7 +124,7 @@ def _write_vehicle(root: Path, truth: Truth, n: int, vid: str) -> dict:
     truth.K_v[vid] = K
     _write_json(side / f"calib/novatel_to_world/{vid}.json", _rigid_json(R_nw, t_nw, n == 0, True))
     l2n = _rigid_json(R_ln, t_ln, False, n != 1)
-    # released form nests under `transform` (spec §2); vehicle 000011 uses the top-level variant
+    # released form nests under `transform` (docs/architecture.md#the-dair-v2x-c-folder); vehicle 000011 uses the top-level variant
     released = {"header": {"stamp": {"secs": 0, "nsecs": 0}, "seq": 0, "frame_id": ""}, "transform": l2n,
                 "frame": "ENU", "child_frame_id": "velodyne"}
     _write_json(side / f"calib/lidar_to_novatel/{vid}.json", l2n if n == 1 else released)

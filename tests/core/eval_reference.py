@@ -1,10 +1,10 @@
 """A plain per-box Python-loop version of the DAIR-V2X evaluation protocol, written straight from
-spec/dair_v2x.md §5, to check emiff_core/evaluate.py against (bench/bench_eval.py, tests/core).
+docs/evaluation.md#the-protocol-step-by-step, to check emiff_core/evaluate.py against (bench/bench_eval.py, tests/core).
 
 Deliberately literal and slow: one box pair at a time, the IoU recomputed inside every (view, threshold)
 matching as the official Evaluator does, Sutherland-Hodgman clipping with the strict `>` inside test,
 point_in_box as the face-plane test, and the DAIR GT range filter done in WORLD coordinates against the
-range cuboid mapped by T_world_vehicle_lidar (§5.1 step 2), before mapping GT to the vehicle frame.
+range cuboid mapped by T_world_vehicle_lidar (docs/evaluation.md#ground-truth-per-frame step 2), before mapping GT to the vehicle frame.
 The only helpers it shares with the project are the corner builders of geometry/boxes.py (EMIFF protocol).
 
 A frame is a dict: gt_corners_world (G,8,3) DAIR order, T_world_vehicle_lidar (4,4), pred_corners (P,8,3)
@@ -24,7 +24,7 @@ THRESHOLDS = [0.3, 0.5, 0.7]
 BUCKETS = [("overall", 0, 100), ("0-30", 0, 30), ("30-50", 30, 50), ("50-100", 50, 100)]
 
 
-# ---- IoU (§5.4) ------------------------------------------------------------------------------------
+# ---- IoU (docs/evaluation.md#iou) ------------------------------------------------------------------------------------
 def sh_clip(subject, clip):
     """Sutherland-Hodgman: clip polygon `subject` by the convex CCW polygon `clip`; None when empty."""
     def inside(p, a, b):
@@ -71,7 +71,7 @@ def _dist(p, q):
 
 
 def box_iou(c1, c2):
-    """Canonical corners (8 x [x, y, z]) -> (iou_3d, iou_bev); any failure gives (0, 0) as in §5.4."""
+    """Canonical corners (8 x [x, y, z]) -> (iou_3d, iou_bev); any failure gives (0, 0) as in docs/evaluation.md#iou."""
     try:
         r1 = [(float(c1[i][0]), float(c1[i][1])) for i in range(4)]
         r2 = [(float(c2[i][0]), float(c2[i][1])) for i in range(4)]
@@ -92,7 +92,7 @@ def box_iou(c1, c2):
     return float(iou_3d), float(iou_bev)
 
 
-# ---- range filter (§5.2) -------------------------------------------------------------------------
+# ---- range filter (docs/evaluation.md#range-buckets) -------------------------------------------------------------------------
 def range_box(x0, y0, z0, x1, y1, z1):
     """range2box corner order: x0y0z0, x1y0z0, x1y1z0, x0y1z0, then the same four at z1."""
     return [[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0],
@@ -129,7 +129,7 @@ def _transform(T, p):
     return [sum(T[i][k] * p[k] for k in range(3)) + T[i][3] for i in range(3)]
 
 
-# ---- matching and AP (§5.5, §5.6) ----------------------------------------------------------------
+# ---- matching and AP (docs/evaluation.md#matching, docs/evaluation.md#ap) ----------------------------------------------------------------
 def compute_type(gts, preds, thr, view):
     """gts: [canonical corners], preds: [(canonical corners, score)] -> ([(score, is_tp)], num_gt)."""
     pool = sorted(preds, key=lambda x: -x[1])    # Python's sort is stable

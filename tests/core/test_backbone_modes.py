@@ -1,4 +1,4 @@
-"""Backbone freezing modes: the paper's (frozen stem + layer1, frozen BN in eval mode, §2) and the
+"""Backbone freezing modes: the paper's (frozen stem + layer1, frozen BN in eval mode, docs/model.md#backbones-and-fpn) and the
 from-scratch one the lite preset trains with (nothing frozen, BN trains)."""
 from __future__ import annotations
 

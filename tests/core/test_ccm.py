@@ -1,4 +1,4 @@
-"""CCM (emiff_core/model/ccm.py): the camera 16-vector by hand, including the flip quirk (§5), and the module."""
+"""CCM (emiff_core/model/ccm.py): the camera 16-vector by hand, including the flip quirk (docs/model.md#ccm), and the module."""
 import torch
 
 from emiff_core.model.ccm import CCM, camera_vector
@@ -36,7 +36,7 @@ def test_camera_vector_by_hand_with_flip_quirk():
 
 
 def test_ccm_param_count_and_shared_module_shapes():
-    assert sum(p.numel() for p in CCM(64, 64).parameters()) == 54816   # §11
+    assert sum(p.numel() for p in CCM(64, 64).parameters()) == 54816   # docs/model.md#parameter-counts
     torch.manual_seed(0)
     ccm = CCM(8, 8).eval()
     f_v, f_i = torch.randn(2, 8, 5, 6), torch.randn(2, 8, 5, 6)

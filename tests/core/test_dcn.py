@@ -85,7 +85,7 @@ def test_zero_offsets_are_a_plain_conv_and_offset_conv_starts_at_zero():
 def test_block_has_no_dcn_bias_and_paper_param_count():
     blk = DeformConvBlock(64)
     assert not hasattr(blk.dcn, "bias")
-    # §11: weight 36,864 + offset conv 10,386 + BN 128
+    # docs/model.md#parameter-counts: weight 36,864 + offset conv 10,386 + BN 128
     assert sum(p.numel() for p in blk.parameters()) == 36864 + 10386 + 128
 
 

@@ -1,6 +1,6 @@
 """The DAIR-V2X protocol (emiff_core/evaluate.py) on hand-worked cases, and against the plain-loop reference.
 
-AP by hand follows spec §5.6: sort by score; precision p_i = tp_i/(i+1) made non-increasing from the right;
+AP by hand follows docs/evaluation.md#ap: sort by score; precision p_i = tp_i/(i+1) made non-increasing from the right;
 recall r_i = tp_i/num_gt; AP = sum over i with r_{i+1} != r_i of (r_{i+1} - r_i) * p_{i+1}. The step of the
 first-ranked prediction is never counted (the "first-step quirk").
 """
@@ -99,7 +99,7 @@ def test_box_straddling_a_border_counts_in_both_buckets():
 
 
 def test_range_box_borders():
-    # §5.2 point_in_box: x0<=x<=x1, y0<=y<=y1, z0<=z<z1 on any corner
+    # docs/evaluation.md#range-buckets point_in_box: x0<=x<=x1, y0<=y<=y1, z0<=z<z1 on any corner
     c = corners_dair(np.array([
         [28.0, 0, -1, 4.0, 1.8, 1.5, 0],        # x 26..30: touches 30 -> 0-30 and 30-50
         [10.0, 0, 1.75, 4.0, 1.8, 1.5, 0],      # bottom exactly at z = 1: top face exclusive -> nowhere

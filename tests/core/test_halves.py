@@ -69,7 +69,7 @@ def test_vehicle_only_fallback(setup):
         mixed = veh(batch.veh_img, batch.veh, f_T, batch.inf, torch.tensor([True, False]))
     assert not torch.equal(full.cls, alone.cls)                      # the infra view changes the result
     assert torch.isfinite(alone.cls).all() and torch.isfinite(alone.reg).all()
-    # mask-aware fusion: an invalid infra view is exactly no infra view, frame by frame (§6 deviation)
+    # mask-aware fusion: an invalid infra view is exactly no infra view, frame by frame (docs/model.md#voxel-fusion deviation)
     # (close, not bit-equal: the convs run on a different batch size, 2B vs B camera views in CCM)
     for k in ("cls", "reg", "dir"):
         torch.testing.assert_close(getattr(invalid, k), getattr(alone, k), rtol=1e-5, atol=1e-5)
@@ -95,7 +95,7 @@ def test_training_step_gradients_and_frozen_parts(setup):
     sum(losses.values()).backward()
     assert all(torch.isfinite(v) for v in losses.values()) and losses["loss_bbox"] > 0
     assert det.infra.encoder.channel[0].weight.grad.abs().sum() > 0     # gradient crosses the simulated link
-    assert det.infra.backbone.layer1[0].conv1.weight.grad is None        # stem + layer1 frozen (§2)
+    assert det.infra.backbone.layer1[0].conv1.weight.grad is None        # stem + layer1 frozen (docs/model.md#backbones-and-fpn)
     assert det.infra.backbone.layer2[0].conv1.weight.grad is not None
     assert not det.vehicle.backbone.bn1.training and not det.vehicle.backbone.layer4[0].bn1.weight.requires_grad
     assert det.vehicle.mfc_v.dcn[0].dcn.conv_offset.weight.grad is not None

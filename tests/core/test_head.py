@@ -1,4 +1,4 @@
-"""Anchor head (spec/emiff_model.md §7): box coder, direction bins, assigner, losses, overfitting, predict."""
+"""Anchor head (docs/model.md#3d-neck-head-and-losses): box coder, direction bins, assigner, losses, overfitting, predict."""
 from __future__ import annotations
 
 import math
@@ -64,7 +64,7 @@ def test_direction_bin_recovers_yaw_for_both_headings():
     yaw = torch.rand(2000, generator=g, dtype=torch.float64) * 2 * math.pi - math.pi    # [-π, π)
     bins = box_coder.direction_target(yaw)
     assert set(bins.tolist()) == {0, 1}
-    # bin 0 covers [-π/2, π/2) (dir_offset -π/2, §7)
+    # bin 0 covers [-π/2, π/2) (dir_offset -π/2, docs/model.md#3d-neck-head-and-losses)
     torch.testing.assert_close(bins, ((yaw >= -math.pi / 2) & (yaw < math.pi / 2)).logical_not().long())
     # the regressed yaw is only known up to π (sin-difference): any yaw + kπ decodes back with the bin
     k = torch.randint(-3, 4, (2000,), generator=g).double()

@@ -1,4 +1,4 @@
-"""Paper-preset shapes and parameter counts (spec/emiff_model.md §2-§5, §11), all on the meta device."""
+"""Paper-preset shapes and parameter counts (docs/model.md, docs/model.md#parameter-counts), all on the meta device."""
 import pytest
 import torch
 
@@ -28,14 +28,14 @@ def _row(s, name):
 
 def test_paper_shapes_at_960x540(paper):
     assert paper["padded_hw"] == [544, 960]
-    assert _row(paper, "infra.neck")["shape"] == "[1, 64, 136, 240]"                     # P2 (§2)
+    assert _row(paper, "infra.neck")["shape"] == "[1, 64, 136, 240]"                     # P2 (docs/model.md#backbones-and-fpn)
     assert _row(paper, "vehicle.neck")["shape"] == ("[1, 64, 136, 240] [1, 64, 68, 120] "
                                                     "[1, 64, 34, 60] [1, 64, 17, 30]")
-    assert paper["transmitted_shape"] == [1, 1, 68, 120] and paper["transmitted_bytes"] == 32640   # §3
-    assert _row(paper, "vehicle.ms_block")["shape"] == _row(paper, "vehicle.neck")["shape"]       # f^M (§3)
-    assert _row(paper, "vehicle.mfc_i")["shape"] == " ".join(["[1, 64, 136, 240]"] * 4)          # §4
-    assert paper["volume_shape"] == [1, 64, 248, 288, 12]                                         # §6
-    assert _row(paper, "vehicle.neck3d")["shape"] == "[1, 256, 288, 248]"                         # BEV (§7)
+    assert paper["transmitted_shape"] == [1, 1, 68, 120] and paper["transmitted_bytes"] == 32640   # docs/model.md#fc-feature-compressor
+    assert _row(paper, "vehicle.ms_block")["shape"] == _row(paper, "vehicle.neck")["shape"]       # f^M (docs/model.md#fc-feature-compressor)
+    assert _row(paper, "vehicle.mfc_i")["shape"] == " ".join(["[1, 64, 136, 240]"] * 4)          # docs/model.md#mca-mfc-and-mfs
+    assert paper["volume_shape"] == [1, 64, 248, 288, 12]                                         # docs/model.md#voxel-fusion
+    assert _row(paper, "vehicle.neck3d")["shape"] == "[1, 256, 288, 248]"                         # BEV (docs/model.md#3d-neck-head-and-losses)
 
 
 def test_paper_parameter_counts(paper):
@@ -43,7 +43,7 @@ def test_paper_parameter_counts(paper):
     assert paper["params_total"] == 57_138_275
     assert round(paper["params_2d_paper"] / 1e6, 2) == 49.31            # without the 8 DCN main weights
     assert paper["params_2d"] - paper["params_2d_paper"] == 8 * 36_864
-    assert 123.0e9 < paper["macs_2d"] < 123.8e9                           # §11: about 123.4 G
+    assert 123.0e9 < paper["macs_2d"] < 123.8e9                           # docs/model.md#parameter-counts: about 123.4 G
 
 
 def test_module_parameter_counts():
@@ -96,7 +96,7 @@ def test_cli_json_last_line(capsys):
 def test_backbone_frozen_parts_and_weight_loading(tmp_path):
     torch.manual_seed(0)
     r = ResNet(18).train()
-    assert not any(m.training for m in r.modules() if isinstance(m, torch.nn.BatchNorm2d))   # norm_eval (§2)
+    assert not any(m.training for m in r.modules() if isinstance(m, torch.nn.BatchNorm2d))   # norm_eval (docs/model.md#backbones-and-fpn)
     assert not any(p.requires_grad for p in list(r.conv1.parameters()) + list(r.layer1.parameters()))
     assert r.layer2[0].conv1.weight.requires_grad and not r.layer2[0].bn1.weight.requires_grad
     # a torchvision-format file (with the classifier) loads; the classifier is dropped

@@ -1,4 +1,4 @@
-"""Rotated BEV NMS (spec/emiff_model.md §7 test_cfg) against a brute-force loop with a reference IoU
+"""Rotated BEV NMS (docs/model.md#3d-neck-head-and-losses test_cfg) against a brute-force loop with a reference IoU
 written here (Sutherland-Hodgman clip of two convex quads, shoelace area)."""
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""Data pipeline: resize/pad/normalise as spec/emiff_model.md §1, the synchronised flip against the
-projection rule of §6, the GT range filter, filter_empty_gt redraws, collate, and checkpoints."""
+"""Data pipeline: resize/pad/normalise as docs/model.md#input-and-schedule, the synchronised flip against the
+projection rule of docs/model.md#voxel-fusion, the GT range filter, filter_empty_gt redraws, collate, and checkpoints."""
 from __future__ import annotations
 
 import cv2
@@ -55,7 +55,7 @@ def _centroid(img: torch.Tensor) -> np.ndarray:
 
 
 def _pixel_by_view_rule(box: np.ndarray, K, E, scale, img_w, flip: bool) -> np.ndarray:
-    """The voxel projection's rule (§6): un-flip (y -> -y), project with K·E, scale, u -> img_w - u."""
+    """The voxel projection's rule (docs/model.md#voxel-fusion): un-flip (y -> -y), project with K·E, scale, u -> img_w - u."""
     c = box[:3].copy()
     if flip:
         c[1] = -c[1]
@@ -87,7 +87,7 @@ def test_test_resize_pad_and_normalisation():
     bgr = np.zeros((1080, 1920, 3), np.uint8)
     bgr[:] = (10, 20, 30)  # B, G, R
     x, scale, img_w, pad_hw = prepare_image(bgr, cfg)
-    assert tuple(x.shape) == (1, 3, 544, 960) and pad_hw == (544, 960)   # 960x540 padded to /32 (§1)
+    assert tuple(x.shape) == (1, 3, 544, 960) and pad_hw == (544, 960)   # 960x540 padded to /32 (docs/model.md#input-and-schedule)
     assert scale == (0.5, 0.5) and img_w == 960
     want = (np.array([30.0, 20.0, 10.0]) - [123.675, 116.28, 103.53]) / [58.395, 57.12, 57.375]  # RGB order
     np.testing.assert_allclose(x[0, :, 100, 100].numpy(), want, rtol=1e-5)
@@ -133,7 +133,7 @@ def test_train_scale_range_mode():
     draws = np.array([sample_train_target(rng, ((912, 513), (1008, 567))) for _ in range(3000)])
     assert draws[:, 0].min() == 912 and draws[:, 0].max() == 1008
     assert draws[:, 1].min() == 513 and draws[:, 1].max() == 567
-    # keep ratio: the tighter edge wins (scale = min(long/1920, short/1080), §1)
+    # keep ratio: the tighter edge wins (scale = min(long/1920, short/1080), docs/model.md#input-and-schedule)
     assert keep_ratio_size(1920, 1080, (1008, 513)) == (912, 513)
     assert keep_ratio_size(1920, 1080, (912, 567)) == (912, 513)
     assert keep_ratio_size(1920, 1080, (1008, 567)) == (1008, 567)

@@ -31,7 +31,7 @@ def _T(R, t) -> np.ndarray:
 
 
 def _hand_poses(truth, vid: str, iid: str):
-    """T_world_vlidar, T_world_vcam, T'_world_ivlidar, T_world_icam from the written values (spec §3)."""
+    """T_world_vlidar, T_world_vcam, T'_world_ivlidar, T_world_icam from the written values (docs/architecture.md#frames-and-calibration)."""
     T_vw = _T(*truth.novatel_to_world[vid]) @ _T(*truth.lidar_to_novatel[vid])
     T_world_vcam = T_vw @ np.linalg.inv(_T(*truth.lidar_to_camera[vid]))
     T_iw = _T(*truth.virtuallidar_to_world[iid])
@@ -68,7 +68,7 @@ def test_poses_equal_the_hand_chain(fixture_dir):
         np.testing.assert_allclose(p.T_world_vehicle_lidar, T_vw, rtol=0, atol=1e-9)
         np.testing.assert_allclose(p.vehicle_cam.T_world_cam, T_world_vcam, rtol=0, atol=1e-9)
         np.testing.assert_allclose(p.infra_cam.T_world_cam, T_world_icam, rtol=0, atol=1e-9)
-        # E_v = lidar_to_camera; E_i = virtuallidar_to_camera ∘ T'_iw⁻¹ ∘ T_vw (spec §3(a), (b))
+        # E_v = lidar_to_camera; E_i = virtuallidar_to_camera ∘ T'_iw⁻¹ ∘ T_vw (docs/architecture.md#frames-and-calibration)
         np.testing.assert_allclose(p.E_v, _T(*truth.lidar_to_camera[p.vehicle_id]), atol=1e-9)
         E_i = _T(*truth.virtuallidar_to_camera[p.infra_id]) @ np.linalg.inv(T_iw) @ T_vw
         np.testing.assert_allclose(p.E_i, E_i, atol=1e-8)
@@ -137,7 +137,7 @@ def test_split_selection_keeps_data_info_order(fixture_dir, tmp_path):
 def test_bundled_official_split_when_the_root_has_none(tmp_path):
     write_dair_fixture(tmp_path, with_split_file=False)
     official = json.loads(BUNDLED_SPLIT_FILE.read_text())["cooperative_split"]
-    assert [len(official[k]) for k in ("train", "val", "test")] == [4813, 1783, 2688]     # spec §4
+    assert [len(official[k]) for k in ("train", "val", "test")] == [4813, 1783, 2688]     # docs/architecture.md#the-dair-v2x-c-folder
     for split in ("train", "val", "test"):
         want = [v for v, _ in PAIRS if v in set(official[split])]
         assert [p.vehicle_id for p in load_pairs(tmp_path, split)] == want

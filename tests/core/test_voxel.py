@@ -1,4 +1,4 @@
-"""Point-sampling voxel fusion and the 3D neck (spec/emiff_model.md §6, §7, §11).
+"""Point-sampling voxel fusion and the 3D neck (docs/model.md#voxel-fusion, docs/model.md#3d-neck-head-and-losses, docs/model.md#parameter-counts).
 
 The projections are computed by hand here in float64 numpy (pinhole formula, resize, flip, padded
 normaliser, align_corners=True nearest rounding) and compared with what sample_view fetched.
@@ -103,14 +103,14 @@ def test_sample_view_reads_the_hand_projected_pixel(K, E):
         assert (inside & (depth > 0)).sum() > 50 and (~inside & (depth > 0)).sum() > 50
         assert (depth < 0).sum() > 50
         if b == 0 and K is K_VEH:
-            # the paper samples behind the camera too (§6): such voxels read a feature, but the mask is 0
+            # the paper samples behind the camera too (docs/model.md#voxel-fusion): such voxels read a feature, but the mask is 0
             behind = inside & (depth < 0) & ok
             assert behind.sum() > 0
             assert (got[2][behind] == 1).all() and (mask[0, 0].numpy()[behind] == 0).all()
 
 
 def test_flipped_image_with_unflipped_points_matches_unflipped():
-    """Flip (§1, §6): the mirrored image's features at the mirrored voxel equal the plain case's.
+    """Flip (docs/model.md#input-and-schedule, docs/model.md#voxel-fusion): the mirrored image's features at the mirrored voxel equal the plain case's.
 
     The resized width equals the padded width here, so the mirror u -> img_w - u is an exact column
     mirror of the feature map; the y range is symmetric, so voxel iy mirrors to Y-1-iy.
@@ -144,7 +144,7 @@ def test_voxel_centre_order_and_bins():
     dx, dy, dz = (x1 - x0) / X, (y1 - y0) / Y, (z1 - z0) / Z
     assert c.shape == (X * Y * Z, 3)
     torch.testing.assert_close(c[0], torch.tensor([x0 + dx / 2, y0 + dy / 2, z0 + dz / 2], dtype=torch.float64))
-    # x fastest, then y, then z (§6): index (iz * Y + iy) * X + ix
+    # x fastest, then y, then z (docs/model.md#voxel-fusion): index (iz * Y + iy) * X + ix
     ix, iy, iz = 3, 5, 2
     want = torch.tensor([x0 + (ix + .5) * dx, y0 + (iy + .5) * dy, z0 + (iz + .5) * dz], dtype=torch.float64)
     torch.testing.assert_close(c[(iz * Y + iy) * X + ix], want)
@@ -202,10 +202,10 @@ def test_paper_shapes_and_parameter_counts_on_meta():
     assert vol.shape == (1, 64, 248, 288, 12) and mask.shape == (1, 1, 248, 288, 12)
     assert bev.shape == (1, 256, 288, 248)
     assert out.cls.shape == (1, 2, 288, 248) and out.reg.shape == (1, 14, 288, 248) and out.dir.shape == (1, 4, 288, 248)
-    assert sum(p.numel() for p in neck.parameters()) == 7_523_328         # §11
-    assert sum(p.numel() for p in head.parameters()) == 5_140             # §11
+    assert sum(p.numel() for p in neck.parameters()) == 7_523_328         # docs/model.md#parameter-counts
+    assert sum(p.numel() for p in head.parameters()) == 5_140             # docs/model.md#parameter-counts
     assert make_anchors(cfg).shape == (142_848, 7)                          # 288 * 248 * 2
-    # no bias on the neck's convs (§7)
+    # no bias on the neck's convs (docs/model.md#3d-neck-head-and-losses)
     assert all(m.bias is None for m in neck.modules() if isinstance(m, torch.nn.Conv3d))
 
 

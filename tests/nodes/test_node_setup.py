@@ -46,7 +46,7 @@ def test_feature_of_another_image_size_is_a_mismatch(tiny_set):
     from msg_codec.feature_frame import FeatureFrame, encode_frame
     cfg = resolve("tiny")
     c, h, w = vehicle_core.expected_shape(cfg, (128, 192))
-    assert (c, h, w) == (1, 16, 24)                            # 128/4/2, 192/4/2 (§3: SCR 4 = one stride-2 layer)
+    assert (c, h, w) == (1, 16, 24)                            # 128/4/2, 192/4/2 (docs/model.md#fc-feature-compressor: SCR 4 = one stride-2 layer)
     frame = FeatureFrame(np.zeros((1, c, h, w), np.float32), np.eye(3), (192, 108), (1.0, 1.0), (128, 192), np.eye(4), 5)
     f = vehicle_core.decode_feature(encode_frame(frame), cfg)
     assert f.f_T.shape == (1, c, h, w) and f.img_w == 192 and f.stamp_ns == 5

@@ -90,7 +90,7 @@ def check_info(msg, cam, frame: str) -> None:
 
 
 def check_gt(msg, boxes: np.ndarray) -> None:
-    assert msg.markers[0].action == 3  # DELETEALL first (ARCHITECTURE.md §3)
+    assert msg.markers[0].action == 3  # DELETEALL first (docs/architecture.md#topics-frames-and-stamps)
     cubes = msg.markers[1:]
     assert len(cubes) == len(boxes)
     for rank, (m, b) in enumerate(zip(cubes, boxes)):

@@ -1,5 +1,5 @@
 """Synthetic DAIR-V2X-C scenes (`emiff sample`): the files are read back with plain json and checked
-against the spec (spec/dair_v2x.md §1-§4, §8) and against the rendered pixels, independently of the
+against the format (docs/architecture.md#the-dair-v2x-c-folder, docs/dataset.md#vic-async-k-which-batch-range) and against the rendered pixels, independently of the
 writer's own helpers (only the scene and the renderer are reused, to know which pixels are which car).
 """
 from __future__ import annotations
@@ -47,7 +47,7 @@ def _project(K, T_cam_src, pts):
 
 
 def _pairs(root: Path):
-    """Per pair: vehicle id, infra id, and the calibrations the spec's chains need (§3), read with json."""
+    """Per pair: vehicle id, infra id, and the calibrations the chains of docs/architecture.md#frames-and-calibration need, read with json."""
     veh = {e["image_path"][-10:-4]: e for e in _load(root / "vehicle-side/data_info.json")}
     inf = {e["image_path"][-10:-4]: e for e in _load(root / "infrastructure-side/data_info.json")}
     for c in _load(root / "cooperative/data_info.json"):
@@ -58,7 +58,7 @@ def _pairs(root: Path):
         vl2w = _load(is_ / i["calib_virtuallidar_to_world_path"])
         T_world_vl = _T(vl2w)
         d = vl2w["relative_error"]
-        T_world_vl[:2, 3] += [float(d["delta_x"] or 0.0), float(d["delta_y"] or 0.0)]   # "" reads as 0 (§2)
+        T_world_vl[:2, 3] += [float(d["delta_x"] or 0.0), float(d["delta_y"] or 0.0)]   # "" reads as 0 (docs/architecture.md#the-dair-v2x-c-folder)
         yield dict(vid=vid, iid=iid, v=v, i=i, coop=c, T_world_lidar=T_world_lidar, T_world_vl=T_world_vl,
                    K_v=np.reshape(_load(vs / v["calib_camera_intrinsic_path"])["cam_K"], (3, 3)),
                    K_i=np.reshape(_load(is_ / i["calib_camera_intrinsic_path"])["cam_K"], (3, 3)),
@@ -204,7 +204,7 @@ def test_batches_splits_and_async_frames(data):
         ids = [int(e["image_path"][-10:-4]) for e in entries]
         assert ids == list(range(int(entries[0]["batch_start_id"]), int(entries[0]["batch_end_id"]) + 1))
         stamps = [int(e["image_timestamp"]) for e in entries]
-        assert all(b - a > 20_000 for a, b in zip(stamps, stamps[1:]))   # VIC-Async-k: i-k is earlier (§8)
+        assert all(b - a > 20_000 for a, b in zip(stamps, stamps[1:]))   # VIC-Async-k: i-k is earlier (docs/dataset.md#vic-async-k-which-batch-range)
     split = _load(data / "cooperative-split-data.json")
     assert set(split) == {"batch_split", "vehicle_split", "infrastructure_split", "cooperative_split"}
     for key, parts in split.items():

@@ -7,17 +7,14 @@ from pathlib import Path
 
 import cv2
 import pytest
+from tests.core.small_train import SMALL, sample_root
 
 ROOT = Path(__file__).resolve().parents[2]
-SMALL = ["--set", "image_size=[128,72]", "--set", "train_scales=[[120,68],[136,76]]"]
 
 
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
-    from emiff_cli.sample_cmd import main as sample_main
-    root = tmp_path_factory.mktemp("syn") / "dair"
-    assert sample_main([str(root), "--pairs", "3", "--seed", "4", "--image-size", "256x144"]) == 0
-    return root
+    return sample_root(tmp_path_factory, pairs=3, seed=4)
 
 
 def _bench(script, *args):

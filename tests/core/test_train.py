@@ -18,23 +18,16 @@ from emiff_core.model.config import resolve
 from emiff_cli.train import main as train_main
 from emiff_core.train import state_hash
 from emiff_core.train_loop import make_model, make_optimizer, milestones
-
-# small images keep a tiny step well under a second; the config (and so the checkpoint) records them
-SMALL = ["--set", "image_size=[128,72]", "--set", "train_scales=[[120,68],[136,76]]"]
-SMALL_CFG = dict(image_size=(128, 72), train_scales=((120, 68), (136, 76)))
+from tests.core.small_train import SMALL, SMALL_CFG, sample_root, train_args
 
 
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
-    from emiff_cli.sample_cmd import main as sample_main
-    root = tmp_path_factory.mktemp("syn") / "dair"
-    assert sample_main([str(root), "--pairs", "6", "--seed", "1", "--image-size", "256x144"]) == 0
-    return root
+    return sample_root(tmp_path_factory, pairs=6, seed=1)
 
 
 def _args(root, out, *extra):
-    return ["--preset", "tiny", "--data", str(root), "--split", "all", "--limit", "2", "--out", str(out),
-            "--epochs", "2", "--repeat", "1", "--device", "cpu", "--seed", "5", "--threads", "1", *SMALL, *extra]
+    return train_args(root, out, 5, *extra)
 
 
 def _losses(out):

@@ -10,21 +10,16 @@ from emiff_core.checkpoint import load_checkpoint
 from emiff_core.model.backbone import ResNet
 from emiff_cli.train import build_parser, main as train_main
 from emiff_core.train import apply_recipe_defaults
-
-SMALL = ["--set", "image_size=[128,72]", "--set", "train_scales=[[120,68],[136,76]]"]
+from tests.core.small_train import sample_root, train_args
 
 
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
-    from emiff_cli.sample_cmd import main as sample_main
-    root = tmp_path_factory.mktemp("syn") / "dair"
-    assert sample_main([str(root), "--pairs", "4", "--seed", "3", "--image-size", "256x144"]) == 0
-    return root
+    return sample_root(tmp_path_factory, pairs=4, seed=3)
 
 
 def _args(root, out, *extra):
-    return ["--preset", "tiny", "--data", str(root), "--split", "all", "--limit", "2", "--out", str(out),
-            "--epochs", "2", "--repeat", "1", "--device", "cpu", "--seed", "1", "--threads", "1", *SMALL, *extra]
+    return train_args(root, out, 1, *extra)
 
 
 def test_backbone_weights_load_into_both_backbones(tmp_path, data_root):

@@ -9,7 +9,7 @@ load of the machine; the link, not the infrastructure computer, is what is measu
 
     python -m emiff_cli.link_features FEATURES.mcap --start-at WALL_NS --readers 2      (the publisher)
 
-publishes them as the node does (the same topic, type and QoS, ros_runtime.qos.FEATURE): after `--readers`
+publishes them as the node does (the same topic, type and QoS, ros_runtime.qos.FEATURE_PUB): after `--readers`
 matched readers, each message at WALL_NS + (log time - the file's first log time), its header.stamp moved
 by the same amount, as `emiff replay --start-at WALL_NS --shift-stamps` moves the camera topics.
 """
@@ -129,13 +129,13 @@ def restamp_feature(cdr: bytes, shift_ns: int) -> bytes:
 
 
 def writer_qos(depth: int = 0, lifespan_ms: float = 0.0, best_effort: bool = False):
-    """The node's feature QoS (ros_runtime.qos.FEATURE), optionally with another history depth, a lifespan
+    """The node's feature writer QoS (ros_runtime.qos.FEATURE_PUB), optionally with another history depth, a lifespan
     (samples older than that leave the writer's history: no resends of stale features) or BEST_EFFORT
     (which only matches BEST_EFFORT readers: not the vehicle node's); for the link table's QoS rows."""
     import copy
     from rclpy.duration import Duration
     from rclpy.qos import ReliabilityPolicy
-    from ros_runtime.qos import FEATURE as FEATURE_QOS
+    from ros_runtime.qos import FEATURE_PUB as FEATURE_QOS
     q = copy.copy(FEATURE_QOS)
     if depth > 0:
         q.depth = depth

@@ -25,7 +25,7 @@ from msg_codec.errors import CodecError
 from msg_codec import topics
 from msg_codec.feature_frame import frame_to_msg
 from ros_runtime.params import Param, ParamError, at_least, declare, watch
-from ros_runtime.qos import DIAGNOSTICS, FEATURE, SENSOR_QOS
+from ros_runtime.qos import DIAGNOSTICS, FEATURE_PUB, SENSOR_QOS
 from msg_codec.quantize import WireSetting
 from ros_runtime.rate_log import RateLimitedLog
 
@@ -76,7 +76,7 @@ class InfraNode(Node):
         self.model_s = 0.0
         self.io_s = 0.0      # callbacks that ran no frame (camera_info, pose) and diagnostics messages, as the
         # vehicle node's io_s: bench/bench_nodes.py adds the difference between two frames to the frame's callback
-        self.pub = self.create_publisher(CompressedImage, TOPICS["feature"], FEATURE)
+        self.pub = self.create_publisher(CompressedImage, TOPICS["feature"], FEATURE_PUB)
         self.diag = self.create_publisher(DiagnosticArray, TOPICS["diagnostics"], DIAGNOSTICS)
         sensor = SENSOR_QOS[p["sensor_qos"]]
         for key, cls, cb in (("info", CameraInfo, self.on_info), ("pose", PoseStamped, self.on_pose),

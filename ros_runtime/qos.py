@@ -7,10 +7,11 @@ import replay (rclpy.qos only).
   BEST_EFFORT reader matches both RELIABLE publishers (`emiff replay`, `ros2 bag play`) and BEST_EFFORT
   ones (camera drivers and localization use the sensor-data profile); a RELIABLE reader would not match the
   latter. `sensor_qos:=reliable` asks for RELIABLE (lock-step replays that must lose nothing).
-- The feature topic crosses the radio link: RELIABLE, KEEP_LAST 10, TRANSIENT_LOCAL on both ends. Why in
-  docs/nodes.md: a feature is ~24 UDP fragments, and RELIABLE repairs a lost fragment instead of losing the
-  frame; KEEP_LAST bounds what is resent (the writer never blocks, old frames are replaced); TRANSIENT_LOCAL
-  hands a vehicle that comes into range the latest features at once.
+- The feature topic crosses the radio link: RELIABLE and TRANSIENT_LOCAL on both ends, the writer KEEP_LAST 1
+  (the reader keeps 10). Why in docs/nodes.md and docs/link.md: a feature is ~24 UDP fragments, and RELIABLE
+  repairs a lost fragment instead of losing the frame; a writer history of 1 means a congested link carries
+  only the newest feature, never repairs of stale ones (the writer never blocks); TRANSIENT_LOCAL hands a
+  vehicle that comes into range the latest feature at once.
 - Replay publishers are RELIABLE (a RELIABLE writer matches both kinds of reader) unless the recording says
   what the original publisher offered (`offered_qos_profiles`, below), which `emiff replay` then reuses.
 """
@@ -37,7 +38,9 @@ REPLAY_PUB = reliable()     # what `emiff replay` offers when a recording stores
 SENSOR_QOS = {"best_effort": best_effort(), "reliable": reliable()}   # the nodes' `sensor_qos` parameter
 SENSOR_SUB = SENSOR_QOS["best_effort"]
 SENSOR_DATA = best_effort(depth=5)  # rclpy's qos_profile_sensor_data, as camera drivers publish
-FEATURE = reliable(latched=True)    # /infrastructure/emiff/feature, writer and reader (docs/nodes.md)
+FEATURE = reliable(latched=True)    # /infrastructure/emiff/feature: the vehicle node's reader (docs/nodes.md)
+FEATURE_PUB = reliable(depth=1, latched=True)   # the infrastructure node's writer: only the newest feature is
+# worth the link (docs/link.md: at 27 Mbit/s with emiff_b's 491 kB feature depth 1 fused 70 % of frames, depth 10 30 %)
 DETECTIONS = reliable()     # /vehicle/emiff/detections: one array per vehicle frame; replay --lock-step waits on it
 DIAGNOSTICS = reliable()    # /diagnostics
 TF = reliable(depth=100)    # /tf as `emiff replay` republishes it on a full ROS install

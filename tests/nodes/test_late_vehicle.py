@@ -37,3 +37,33 @@ def test_vehicle_node_started_after_the_feature_still_fuses(ros_domain, tiny_set
         codes = [stop(p) for p in (infra, vehicle) if p is not None]
         bus.close()
     assert codes == [0, 0]
+
+
+def test_a_late_vehicle_node_gets_only_the_newest_feature(ros_domain, tiny_set, tmp_path):
+    """The infrastructure node's writer keeps one feature (ros_runtime/qos.py FEATURE_PUB, docs/link.md): a
+    vehicle node that matches after two features were sent receives the second only, so its frame 0 is not
+    fused with feature 0 (with a writer history of 10 it would be), and its frame 1 is fused with feature 1."""
+    ck = str(tiny_set.checkpoint)
+    bus = Bus(ros_domain, tiny_set.mcap)
+    infra = start_node("infra", ros_domain, tmp_path / "infra.log", {"checkpoint": ck})
+    vehicle = None
+    try:
+        wait_ready(infra, tmp_path / "infra.log")
+        bus.wait_matched(INFRA_INPUTS)
+        for k in (0, 1):
+            bus.publish_pair(k, sides=("infrastructure",))
+            bus.wait_count(FEATURE, k + 1, timeout_s=120)
+        vehicle = start_node("vehicle", ros_domain, tmp_path / "vehicle.log",
+                             {"checkpoint": ck, "wait_ms": 1000.0, "max_age_ms": 200.0})
+        wait_ready(vehicle, tmp_path / "vehicle.log")
+        bus.wait_matched(VEHICLE_INPUTS)
+        got = []
+        for k in (0, 1):
+            bus.publish_pair(k, sides=("vehicle",))
+            got.append(vehicle_diag(bus.wait_count(DIAGNOSTICS, k + 1, timeout_s=120, name="emiff_vehicle_node")[-1]))
+        assert not (got[0].fused and got[0].feature_stamp_ns == bus.infra_stamp(0)), got[0]
+        assert got[1].fused and got[1].feature_stamp_ns == bus.infra_stamp(1), got[1]
+    finally:
+        codes = [stop(p) for p in (infra, vehicle) if p is not None]
+        bus.close()
+    assert codes == [0, 0]

@@ -106,7 +106,7 @@ def problems_of(src: Path, text: str) -> list[str]:
 def test_checker_finds_what_it_must():
     """The checker itself: each kind of bad reference is reported, good ones are not."""
     src = ROOT / "emiff_core" / "model" / "ccm.py"
-    bad = [f"({"spec/" + "emiff_model.md"} {SECTION_SIGN}5)", f"see {SECTION_SIGN}3", "../" + "shared/spec",
+    bad = ["(" + "spec/" + f"emiff_model.md {SECTION_SIGN}5)", f"see {SECTION_SIGN}3", "../" + "shared/spec",
            "ARCHI" + "TECTURE.md", "STY" + "LE.md", "docs/no_such_page.md", "emiff_core/model/no_such.py",
            "docs/model.md#no-such-section"]
     for ref in bad:

@@ -301,10 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     from replay.mcap_io import McapIOError
     try:
         s = run(a)
-    except link_net.LinkError as e:
-        print(f"emiff link: {e}", file=sys.stderr)
-        return 2
-    except ValueError as e:
+    except (link_net.LinkError, ValueError) as e:
         print(f"emiff link: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -25,7 +25,7 @@ from msg_codec.errors import CodecError
 from msg_codec import topics
 from msg_codec.feature_frame import frame_to_msg
 from ros_runtime.params import Param, ParamError, at_least, declare, watch
-from ros_runtime.qos import DIAGNOSTICS, FEATURE_PUB, SENSOR_QOS
+from ros_runtime.qos import DIAGNOSTICS, FEATURE_PUB, SENSOR_QOS, SENSOR_QOS_PARAM
 from msg_codec.quantize import WireSetting
 from ros_runtime.rate_log import RateLimitedLog
 
@@ -42,8 +42,7 @@ PARAMS = (
     Param("fast", True, "the exact fast path (BN folding, channels_last, jit; equal to eager within 1e-4)"),
     Param("bf16", False, "conv-heavy modules in bf16: faster, NOT exact (docs/realtime.md); needs fast"),
     Param("threads", 0, "torch intra-op threads, 0 = every core this process may use", at_least(0)),
-    Param("sensor_qos", "best_effort", "camera and pose subscriptions: best_effort matches every publisher",
-          choices=tuple(SENSOR_QOS)),
+    SENSOR_QOS_PARAM,
     Param("frame_id", "infrastructure_camera", "frame of the feature message (the roadside camera)"),
     Param("sign_key", "", "'' = unsigned frames; a private key file of `emiff keygen`: every frame signed "
           "(Ed25519, docs/reliability.md)"),

@@ -40,7 +40,7 @@ from msg_codec.diagnostics import VEHICLE_NODE, VehicleFrameStatus
 from msg_codec.feature_frame import msg_to_frame_bytes
 from msg_codec.markers import boxes_to_marker_array
 from ros_runtime.params import Param, ParamError, above, at_least, declare, watch
-from ros_runtime.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_QOS
+from ros_runtime.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_QOS, SENSOR_QOS_PARAM
 from ros_runtime.rate_log import RateLimitedLog
 
 NAME = VEHICLE_NODE
@@ -64,8 +64,7 @@ PARAMS = (
     Param("max_pose_gap_ms", 250.0, "vehicle poses around an image stamp may be this far apart", above(0.0), True),
     Param("pose_wait_ms", 200.0, "how long an image waits for a vehicle pose at or after its stamp", at_least(0.0), True),
     Param("pose_buffer", 400, "vehicle poses kept (400 = 4 s at 100 Hz)", at_least(2)),
-    Param("sensor_qos", "best_effort", "camera and pose subscriptions: best_effort matches every publisher",
-          choices=tuple(SENSOR_QOS)),
+    SENSOR_QOS_PARAM,
     Param("frame_id", "vehicle_lidar", "frame of the detections (the vehicle LiDAR frame)"),
     Param("trusted_keys", "", "'' = accept unsigned features; else comma-separated public key files: only "
           "features signed by one of them (docs/reliability.md)"),

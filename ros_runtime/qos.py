@@ -20,6 +20,7 @@ from __future__ import annotations
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ros_runtime.errors import RosRuntimeError
+from ros_runtime.params import Param
 
 
 def reliable(depth: int = 10, latched: bool = False) -> QoSProfile:
@@ -37,6 +38,8 @@ def best_effort(depth: int = 10) -> QoSProfile:
 REPLAY_PUB = reliable()     # what `emiff replay` offers when a recording stores no QoS; `emiff convert` stores it
 SENSOR_QOS = {"best_effort": best_effort(), "reliable": reliable()}   # the nodes' `sensor_qos` parameter
 SENSOR_SUB = SENSOR_QOS["best_effort"]
+SENSOR_QOS_PARAM = Param("sensor_qos", "best_effort", "camera and pose subscriptions: best_effort matches every "
+                         "publisher", choices=tuple(SENSOR_QOS))   # both nodes' parameter
 SENSOR_DATA = best_effort(depth=5)  # rclpy's qos_profile_sensor_data, as camera drivers publish
 FEATURE = reliable(latched=True)    # /infrastructure/emiff/feature: the vehicle node's reader (docs/nodes.md)
 FEATURE_PUB = reliable(depth=1, latched=True)   # the infrastructure node's writer: only the newest feature is

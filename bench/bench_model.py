@@ -121,12 +121,13 @@ def paper_macs() -> list[str]:
     return lines
 
 
-FAST_STEPS = ("eager", "+fold_bn", "+channels_last", "+jit", "+bf16 (not exact)")
+FAST_STEPS = ("eager", "+fold_bn", "+fold_neck", "+channels_last", "+jit", "+bf16 (not exact)")
 
 
 def fast_variants():
     from emiff_core.model.accelerate import EAGER, FastOptions
-    return dict(zip(FAST_STEPS, (EAGER, FastOptions(channels_last=False, jit=False), FastOptions(jit=False),
+    return dict(zip(FAST_STEPS, (EAGER, FastOptions(fold_neck=False, channels_last=False, jit=False),
+                                 FastOptions(channels_last=False, jit=False), FastOptions(jit=False),
                                  FastOptions(), FastOptions(bf16=True))))
 
 

@@ -1,6 +1,6 @@
 """Node overhead and end-to-end latency at a preset (default lite), two node processes on this machine.
 
-    .venv/bin/python bench/bench_nodes.py [--preset lite] [--pairs 8] [--checkpoint CK] [--data ROOT] [--no-fast] [--json]
+    .venv/bin/python bench/bench_nodes.py [--preset lite] [--pairs 8] [--checkpoint CK] [--data ROOT] [--no-fast] [--no-ahead] [--json]
 
 Frames go one at a time (the next pair is published when the previous detections arrived), so each number
 is one frame's own cost, not queueing. Two phases of --pairs pairs each, the same two node processes:
@@ -21,7 +21,10 @@ Reported:
   - node over plain: in phase 1, after each node frame (nodes idle), this process runs the same frame through
     the plain functions (run_infra, then run_vehicle with the feature the infrastructure node sent), on
     models loaded and warmed up on this thread as the nodes do; per frame the node's run time (decode +
-    prepare + model [+ encode]) over the plain one, median over the frames: node and plain interleaved;
+    prepare + model [+ encode]; vehicle: + the stages it computed ahead, vehicle_feature_ms and
+    infra_scales_ms) over the plain one, median over the frames: node and plain interleaved;
+  - vehicle_frame_ms_p50 is the frame's own run once its feature is decided (what the latency sees);
+    vehicle_compute_ms_p50 adds the stages computed ahead (what the cores spend per frame: <= 100 ms for 10 Hz);
   - exact_max_diff: the same frames through the eager and the fast model in this process, the largest
     difference of boxes and scores (inf if the box counts differ) and of the infrastructure f_T.
 --json ends the output with one JSON line of the headline numbers (frame p50s, end to end, ratios, diffs).
@@ -71,6 +74,8 @@ def pct(v) -> str:
 
 
 PHASES = ("each node on its own", "as a pipeline")
+# a vehicle frame's compute: its own run and the stages done ahead while it waited (node parameter ahead)
+VEHICLE_COMPUTE = ("decode_ms", "prepare_ms", "model_ms", "vehicle_feature_ms", "infra_scales_ms")
 
 
 def pair_inputs(bus: Bus, k: int):
@@ -151,7 +156,8 @@ def run(a, work: Path) -> dict:
     logs = {k: work / f"{k}.log" for k in ("infra", "vehicle")}
     common = {"checkpoint": ck, "fast": str(a.fast).lower(), "threads": a.node_threads}
     nodes = {"infra": start_node("infra", env, logs["infra"], {**common, "wire": a.wire}),
-             "vehicle": start_node("vehicle", env, logs["vehicle"], {**common, "wait_ms": 60000.0})}
+             "vehicle": start_node("vehicle", env, logs["vehicle"], {**common, "wait_ms": 60000.0,
+                                                                      "ahead": str(a.ahead).lower()})}
     plain = Plain(ck, a.fast, a.wire, a.node_threads)
     e2e = []
     try:
@@ -203,20 +209,24 @@ def report(bus: Bus, e2e: list[float], m: int, plain: Plain) -> dict:
         print("latency ms                       p50      p95")
         print(f"end to end (publish -> dets) {pct(lat)}")
         for side, ds, keys in (("infra", i, ("decode_ms", "prepare_ms", "model_ms", "encode_ms", "frame_ms")),
-                               ("vehicle", v, ("decode_ms", "prepare_ms", "model_ms", "frame_ms", "waited_ms"))):
+                               ("vehicle", v, ("decode_ms", "prepare_ms", "model_ms", "vehicle_feature_ms",
+                                               "infra_scales_ms", "frame_ms", "waited_ms"))):
             for k in keys:
                 print(f"  {side + '.' + k:<27}{pct(f(ds, k))}")
-        print(f"feature: {v[-1]['feature_payload_bytes']} B payload, {v[-1]['feature_frame_bytes']} B frame; "
-              f"fused {sum(d['fused'] == '1' for d in v)}/{len(v)}")
+        print(f"feature: {v[-1].feature_payload_bytes} B payload, {v[-1].feature_frame_bytes} B frame; "
+              f"fused {sum(d.fused for d in v)}/{len(v)}")
+    print("\nframe ms in order (both phases): vehicle " + " ".join(f"{d.number('frame_ms'):.0f}" for d in v_all)
+          + "; plain " + " ".join(f"{x:.0f}" for x in plain.ms["vehicle"]))
     sl = slice(1, m)                                # phase 1 less its first frame
-    run_ms = {"infra": [sum(float(d[k]) for k in ("decode_ms", "prepare_ms", "model_ms", "encode_ms")) for d in i_all[sl]],
-              "vehicle": [sum(float(d[k]) for k in ("decode_ms", "prepare_ms", "model_ms")) for d in v_all[sl]]}
+    run_ms = {"infra": [sum(d.number(k) for k in ("decode_ms", "prepare_ms", "model_ms", "encode_ms")) for d in i_all[sl]],
+              "vehicle": [sum(d.number(k) for k in VEHICLE_COMPUTE) for d in v_all[sl]]}
     ratio = {k: float(np.median(np.divide(run_ms[k], plain.ms[k][sl]))) for k in run_ms}
     print("\nnode over plain (phase 1, same frames, interleaved)   node ms p50  plain ms p50  median ratio")
     for k in run_ms:
         print(f"  {k:<50}{np.median(run_ms[k]):8.1f} {np.median(plain.ms[k][sl]):12.1f} {ratio[k]:10.3f}")
     print(f"exact_max_diff (fast vs eager: boxes, scores, f_T) {plain.diff:.3g}")
     return {"vehicle_frame_ms_p50": float(np.median(f(v_all[sl], "frame_ms"))),
+            "vehicle_compute_ms_p50": float(np.median(run_ms["vehicle"])),
             "infra_frame_ms_p50": float(np.median(f(i_all[sl], "frame_ms"))),
             "end_to_end_ms_p50": float(np.median(e2e[m + 1:2 * m])),
             "end_to_end_own_ms_p50": float(np.median(e2e[1:m])),
@@ -235,13 +245,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wire", default="fp32")
     p.add_argument("--domain", type=int, default=57, help="ROS_DOMAIN_ID for this run (1..101)")
     p.add_argument("--fast", action=argparse.BooleanOptionalAction, default=True, help="the nodes' exact fast path")
+    p.add_argument("--ahead", action=argparse.BooleanOptionalAction, default=True,
+                   help="the vehicle node's stages computed ahead while a frame waits (its ahead parameter)")
     p.add_argument("--json", action="store_true", help="end with one JSON line of the headline numbers")
     p.add_argument("--node-threads", type=int, default=0, help="the nodes' threads parameter (0: every core)")
     a = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="bench_nodes_") as d:
         out = run(a, Path(d))
     import torch
-    out.update(preset=a.preset, fast=a.fast, threads=torch.get_num_threads(), pairs=a.pairs,
+    out.update(preset=a.preset, fast=a.fast, ahead=a.ahead, threads=torch.get_num_threads(), pairs=a.pairs,
                load_avg_1min=__import__("os").getloadavg()[0])
     if a.json:
         print(json.dumps(out))

@@ -12,8 +12,8 @@ the ROS side (subscriptions, pairing, timers) and never touches torch.
 """
 from __future__ import annotations
 
-import queue
 import threading
+from collections import deque
 from typing import Any, Callable
 
 _STOP = object()
@@ -25,11 +25,16 @@ class ModelThread:
     submit(fn, *args): run fn(model, *args) on the thread, FIFO; returns at once. An exception fn lets out
     stops the thread; check() re-raises it in the owner's thread (a node calls it from a timer, so the
     process ends with the traceback instead of hanging without a model).
-    call(fn, *args): the same, but waits and returns fn's result (or raises its exception).
-    close(): finish the queued jobs, then stop (idempotent)."""
+    submit_ahead(fn, *args): work that may be done ahead (a frame's stages computed while it waits for its
+    partner): run only while no submit() job waits, FIFO, at most `ahead_max` kept (the oldest dropped),
+    and dropped at close. Its fn must expect to be overtaken (the frame may have run already).
+    call(fn, *args): like submit, but waits and returns fn's result (or raises its exception).
+    close(): finish the queued submit() jobs, then stop (idempotent)."""
 
-    def __init__(self, load: Callable[[], Any], name: str = "model", threads: int = 0):
-        self._jobs: queue.Queue = queue.Queue()
+    def __init__(self, load: Callable[[], Any], name: str = "model", threads: int = 0, ahead_max: int = 8):
+        self._jobs: deque = deque()
+        self._ahead: deque = deque(maxlen=ahead_max)
+        self._cond = threading.Condition()
         self._loaded = threading.Event()
         self._error: Exception | None = None     # from load(): re-raised by the constructor
         self.error: Exception | None = None      # from a submitted job: the thread has stopped
@@ -40,6 +45,12 @@ class ModelThread:
         if self._error is not None:
             self._thread.join()
             raise self._error
+
+    def _next(self):
+        with self._cond:
+            while not self._jobs and not self._ahead:
+                self._cond.wait()
+            return self._jobs.popleft() if self._jobs else self._ahead.popleft()
 
     def _main(self, load: Callable[[], Any], threads: int) -> None:
         try:
@@ -53,7 +64,7 @@ class ModelThread:
             return
         self._loaded.set()
         while True:
-            job = self._jobs.get()
+            job = self._next()
             if job is _STOP:
                 return
             fn, args = job
@@ -63,8 +74,16 @@ class ModelThread:
                 self.error = e
                 return
 
+    def _put(self, queue_: deque, item) -> None:
+        with self._cond:
+            queue_.append(item)
+            self._cond.notify()
+
     def submit(self, fn: Callable, *args) -> None:
-        self._jobs.put((fn, args))
+        self._put(self._jobs, (fn, args))
+
+    def submit_ahead(self, fn: Callable, *args) -> None:
+        self._put(self._ahead, (fn, args))
 
     def call(self, fn: Callable, *args) -> Any:
         box: list = []
@@ -77,7 +96,7 @@ class ModelThread:
                 box.append((False, e))
             finally:
                 ev.set()
-        self._jobs.put((run, args))
+        self.submit(run, *args)
         ev.wait()
         ok, value = box[0]
         if not ok:
@@ -90,12 +109,15 @@ class ModelThread:
             raise RuntimeError(f"model thread stopped: {type(self.error).__name__}: {self.error}") from self.error
 
     def pending(self) -> int:
-        """Jobs queued and not yet started."""
-        return self._jobs.qsize()
+        """submit() jobs queued and not yet started."""
+        with self._cond:
+            return len(self._jobs)
 
     def close(self, timeout_s: float = 30.0) -> None:
         if self._thread.is_alive():
-            self._jobs.put(_STOP)
+            with self._cond:
+                self._ahead.clear()
+            self._put(self._jobs, _STOP)
             self._thread.join(timeout_s)
 
     @property

@@ -18,7 +18,7 @@ from emiff_core.checkpoint import CheckpointError, load_half_checkpoint
 from emiff_core.data.pipeline import decode_image, keep_ratio_size, padded_size, prepare_image
 from emiff_core.model.config import ModelConfig
 from emiff_core.model.detections import Detections
-from emiff_core.model.vehicle_half import VehicleHalf
+from emiff_core.model.vehicle_half import Early, VehicleHalf
 from emiff_core.model.views import ViewBatch
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE, Limits, decode_frame
 
@@ -167,22 +167,72 @@ class VehicleOutput:
     timings_ms: dict[str, float]
 
 
+@dataclass(frozen=True)
+class VehicleImage:
+    """A vehicle JPEG decoded and prepared for the model, optionally with its f_veh computed ahead."""
+    x: torch.Tensor                     # (1, 3, H_pad, W_pad) on the model's device
+    scale: tuple[float, float]
+    img_w: int
+    pad_hw: tuple[int, int]
+    f_veh: torch.Tensor | None          # (1, C, H_pad/4, W_pad/4): VehicleHalf.vehicle_feature(x), or None
+    timings_ms: dict[str, float]        # decode_ms, prepare_ms[, vehicle_feature_ms]
+
+
 @torch.no_grad()
-def run_vehicle(cfg: ModelConfig, model: VehicleHalf, inp: VehicleInput, feature: InfraFeature | None) -> VehicleOutput:
-    """Detections in vehicle_lidar for one frame; feature None = vehicle-only (VehicleHalf's fallback)."""
+def prepare_vehicle_image(cfg: ModelConfig, model: VehicleHalf, jpeg: bytes, with_feature: bool) -> VehicleImage:
+    """decode + prepare (+ f_veh when with_feature): what a node can run as soon as the image is there."""
     dev = next(model.parameters()).device
     t0 = time.perf_counter()
-    bgr = decode_image(inp.jpeg, "vehicle image")                                       # (H, W, 3) uint8
+    bgr = decode_image(jpeg, "vehicle image")                                       # (H, W, 3) uint8
     td = time.perf_counter()
-    x, scale, img_w, pad_hw = prepare_image(bgr, cfg)                                   # (1, 3, H_pad, W_pad)
-    view_v = view_batch(inp.K, extrinsic(inp.T_world_camera, inp.T_world_vehicle_lidar), scale, img_w, pad_hw, dev)
+    x, scale, img_w, pad_hw = prepare_image(bgr, cfg)                               # (1, 3, H_pad, W_pad)
+    x = x.to(dev)
+    tp = time.perf_counter()
+    timings = {"decode_ms": 1e3 * (td - t0), "prepare_ms": 1e3 * (tp - td)}
+    f_veh = None
+    if with_feature and cfg.use_vehicle:
+        f_veh = model.vehicle_feature(x)
+        timings["vehicle_feature_ms"] = 1e3 * (time.perf_counter() - tp)
+    return VehicleImage(x, scale, img_w, pad_hw, f_veh, timings)
+
+
+@torch.no_grad()
+def infra_scales(cfg: ModelConfig, model: VehicleHalf, feature: InfraFeature) -> tuple[list[torch.Tensor], float]:
+    """The feature's infra scales (VehicleHalf.infra_scales), what a node can run as soon as the feature is
+    there -> (scales, ms)."""
+    dev = next(model.parameters()).device
+    t0 = time.perf_counter()
+    scales = model.infra_scales(torch.from_numpy(feature.f_T).to(dev))
+    return scales, 1e3 * (time.perf_counter() - t0)
+
+
+@torch.no_grad()
+def run_vehicle(cfg: ModelConfig, model: VehicleHalf, inp: VehicleInput, feature: InfraFeature | None,
+                image: VehicleImage | None = None, scales: tuple[list[torch.Tensor], float] | None = None
+                ) -> VehicleOutput:
+    """Detections in vehicle_lidar for one frame; feature None = vehicle-only (VehicleHalf's fallback).
+    image (prepare_vehicle_image of inp.jpeg) and scales (infra_scales of feature): stages computed ahead,
+    the same numbers; their times come back in timings_ms (vehicle_feature_ms, infra_scales_ms)."""
+    dev = next(model.parameters()).device
+    if image is None:
+        image = prepare_vehicle_image(cfg, model, inp.jpeg, with_feature=False)
+    t0 = time.perf_counter()
+    view_v = view_batch(inp.K, extrinsic(inp.T_world_camera, inp.T_world_vehicle_lidar), image.scale,
+                        image.img_w, image.pad_hw, dev)
     f_T, view_i = None, None
+    timings = dict(image.timings_ms)
     if feature is not None and cfg.use_infra:
         f_T = torch.from_numpy(feature.f_T).to(dev)                                      # (1, c, h, w)
         E_i = extrinsic(feature.T_world_cam, inp.T_world_vehicle_lidar)
         view_i = view_batch(feature.K, E_i, feature.scale_wh, feature.img_w, feature.pad_hw, dev)
+    else:
+        scales = None
+    if scales is not None:
+        timings["infra_scales_ms"] = scales[1]
     t1 = time.perf_counter()
-    dets = model.predict(x.to(dev), view_v, f_T, view_i)[0]
+    early = Early(image.f_veh, scales[0] if scales is not None else None)
+    dets = model.predict(image.x, view_v, f_T, view_i, early=early)[0]
     t2 = time.perf_counter()
-    return VehicleOutput(dets, 1e3 * (t2 - t1), {"decode_ms": 1e3 * (td - t0), "prepare_ms": 1e3 * (t1 - td),
-                                                    "model_ms": 1e3 * (t2 - t1)})
+    timings["prepare_ms"] += 1e3 * (t1 - t0)
+    timings["model_ms"] = 1e3 * (t2 - t1)
+    return VehicleOutput(dets, 1e3 * (t2 - t1), timings)

@@ -6,7 +6,9 @@ The executor (one thread) serves the subscriptions and the pairing timer, so fea
 wait_ms deadlines are kept while a frame runs; all torch work (loading, warm-up, every frame) runs on one
 ModelThread (emiff_core/model_thread.py: a model run from another thread than the one that loaded it was
 1.6x slower, docs/realtime.md). Frames leave the pairing in order and the model thread runs them in that
-order: one detections message per frame.
+order: one detections message per frame. While a frame waits for its feature (or a feature for its frame),
+the model thread computes what needs only the one that arrived (`ahead`: the image's f_veh, the feature's
+infra scales), in its idle time, so the frame's own run is shorter; the numbers are the same.
 A bad feature costs one error line and is dropped; its frame then runs vehicle-only. Any failure while handling
 one input or one frame costs that frame (error lines rate-limited, with a count); a frame that fails (bad image,
 insane pose, a model exception) still gets its detections message (no boxes) with an ERROR status in
@@ -19,6 +21,7 @@ Parameters: the PARAMS table (ros_runtime/params.py checks them; runtime changes
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
@@ -44,9 +47,12 @@ from ros_runtime.qos import DETECTIONS, DIAGNOSTICS, FEATURE, SENSOR_QOS, SENSOR
 from ros_runtime.rate_log import RateLimitedLog
 
 NAME = VEHICLE_NODE
-# Pairing deadline check (and the model thread's health). Always on; an idle tick costs microseconds.
-TIMER_S = 0.01
+# Pairing and pose deadlines: checked every DEADLINE_S while a frame waits, and not at all while none does
+# (a 100 Hz wake-up of the executor during a frame took CPU and the GIL from the model thread on 2 cores).
+DEADLINE_S = 0.01
+HEALTH_S = 0.5      # the model thread's health check (a stopped thread ends the process)
 INPUT_DEPTH = 100   # samples each camera / pose subscription holds (10 s of frames at 10 Hz)
+AHEAD_IMAGES, AHEAD_FEATURES = 16, 4   # stages computed ahead that are kept (the oldest go first)
 JOBS_MAX = 8   # frames queued for the model thread; beyond, a frame is dropped (counted): bounded memory and latency
 TOPICS = {k: topics.relative(v) for k, v in {
     "image": topics.VEHICLE_IMAGE, "info": topics.VEHICLE_INFO, "cam_pose": topics.VEHICLE_CAM_POSE,
@@ -59,6 +65,8 @@ PARAMS = (
     Param("fast", True, "the exact fast path (BN folding, channels_last, jit; equal to eager within 1e-4)"),
     Param("bf16", False, "conv-heavy modules in bf16: faster, NOT exact (docs/realtime.md); needs fast"),
     Param("threads", 0, "torch threads of the model thread, 0 = every core this process may use", at_least(0)),
+    Param("ahead", True, "compute a frame's image stage and a feature's scales as soon as each arrives, while "
+          "the frame waits for its partner (the same numbers; docs/realtime.md)"),
     Param("max_age_ms", 200.0, "a feature serves a frame when |stamp difference| <= this", at_least(0.0), True),
     Param("wait_ms", 300.0, "how long a frame waits for a feature no earlier frame used", at_least(0.0), True),
     Param("max_pose_gap_ms", 250.0, "vehicle poses around an image stamp may be this far apart", above(0.0), True),
@@ -73,6 +81,11 @@ PARAMS = (
 )
 
 
+def _bound(d: OrderedDict, n: int) -> None:
+    while len(d) > n:
+        d.popitem(last=False)
+
+
 class VehicleNode(Node):
     def __init__(self):
         super().__init__(NAME)
@@ -82,6 +95,12 @@ class VehicleNode(Node):
             raise core.SetupError(str(e)) from None
         self.frame_id = p["frame_id"]
         self.threads = torch_threads(p["threads"])
+        self.ahead = p["ahead"]
+        # stages computed ahead, on the model thread only: vehicle frame stamp -> VehicleImage,
+        # feature stamp -> (infra scales, ms); bounded (a frame dropped later leaves its entry to age out)
+        self.ahead_images: OrderedDict = OrderedDict()
+        self.ahead_scales: OrderedDict = OrderedDict()
+        self.last_run_stamp = -1
         load = lambda: core.load_model(p["checkpoint"], p["preset"], p["device"], fast=p["fast"],  # noqa: E731
                                        warm=True, bf16=p["bf16"])
         self.worker = ModelThread(load, name="vehicle-model", threads=self.threads)
@@ -97,7 +116,9 @@ class VehicleNode(Node):
         self.io_s = self.compute_s = self.model_s = 0.0   # seconds in io / compute callbacks, in the model call
         self.det_pub = self.create_publisher(MarkerArray, TOPICS["detections"], DETECTIONS)
         self.diag = self.create_publisher(DiagnosticArray, TOPICS["diagnostics"], DIAGNOSTICS)
-        self.create_timer(TIMER_S, self.tick)
+        self.deadline = self.create_timer(DEADLINE_S, self.tick)
+        self.deadline.cancel()                 # started by release() when a frame waits
+        self.create_timer(HEALTH_S, self.worker.check)
         self.create_subscription(CompressedImage, TOPICS["feature"], self.on_feature, FEATURE)
         base = SENSOR_QOS[p["sensor_qos"]]   # a burst is held in the readers, not overwritten there (INPUT_DEPTH)
         sensor = QoSProfile(history=base.history, depth=INPUT_DEPTH, reliability=base.reliability,
@@ -131,6 +152,7 @@ class VehicleNode(Node):
         try:
             cb(msg)
             self.assemble()
+            self.arm()
         except Exception as e:  # noqa: BLE001 - any failure on one input costs that input, never the process
             self.counts["bad_inputs"] += 1
             self.errors("input", f"{type(msg).__name__} at stamp {stamp_to_ns(msg.header.stamp)} dropped "
@@ -167,6 +189,8 @@ class VehicleNode(Node):
                                       f"({self.counts['frames_skipped']} skipped so far)")
         for frame in done:
             self.pairing.add_frame(frame, frame.stamp_ns, time.monotonic_ns())
+            if self.ahead:
+                self.worker.submit_ahead(self.image_ahead, frame)
         if done:
             self.release()
 
@@ -182,11 +206,12 @@ class VehicleNode(Node):
                                    f"{type(e).__name__}: {e}")
             return
         self.pairing.add_feature(feature.stamp_ns, feature)
+        if self.ahead and self.cfg.use_infra:
+            self.worker.submit_ahead(self.feature_ahead, feature)
         self.release()
         self.io_s += time.perf_counter() - t0
 
     def tick(self) -> None:
-        self.worker.check()      # a bug that stopped the model thread ends the process (traceback), no hang
         self.release()
 
     def release(self) -> None:
@@ -200,19 +225,51 @@ class VehicleNode(Node):
                                               f"wait for the model ({self.counts['frames_dropped_overload']} so far)")
                     continue
                 self.worker.submit(self.run, job)
+        self.arm()
+
+    def arm(self) -> None:
+        """The deadline timer runs exactly while a frame waits for its pose or its feature."""
+        waiting = bool(self.pairing.waiting() or self.frames.waiting())
+        if waiting and self.deadline.is_canceled():
+            self.deadline.reset()
+        elif not waiting and not self.deadline.is_canceled():
+            self.deadline.cancel()
 
     def destroy_node(self) -> None:
         self.worker.close()      # finish the frame in flight before the publishers go
         super().destroy_node()
 
+    def image_ahead(self, loaded, frame) -> None:
+        """Model thread, while the frame waits for its feature: decode, prepare and f_veh of its image."""
+        if frame.stamp_ns <= self.last_run_stamp or frame.stamp_ns in self.ahead_images:
+            return               # the frame has run already (or this is a repeat)
+        try:
+            self.ahead_images[frame.stamp_ns] = core.prepare_vehicle_image(self.cfg, loaded[1], frame.jpeg, True)
+        except Exception:  # noqa: BLE001 - the frame itself runs into the same error and reports it
+            return
+        _bound(self.ahead_images, AHEAD_IMAGES)
+
+    def feature_ahead(self, loaded, feature) -> None:
+        """Model thread, as soon as a feature is checked: its infra scales (decoder, multi-scale block, MFC)."""
+        if feature.stamp_ns in self.ahead_scales:
+            return
+        try:
+            self.ahead_scales[feature.stamp_ns] = core.infra_scales(self.cfg, loaded[1], feature)
+        except Exception:  # noqa: BLE001 - a frame using this feature runs into the same error and reports it
+            return
+        _bound(self.ahead_scales, AHEAD_FEATURES)
+
     def run(self, loaded, job) -> None:
         """One frame on the model thread: run_vehicle, detections, diagnostics."""
         t0 = time.perf_counter()
         f, feature = job.frame, job.feature
+        self.last_run_stamp = max(self.last_run_stamp, f.stamp_ns)
+        image = self.ahead_images.pop(f.stamp_ns, None)
+        scales = self.ahead_scales.get(feature.stamp_ns) if feature is not None else None
         try:
             T_world_cam = join_camera(f.T_world_camera, self.camera_r)   # exact affine camera: pose + CameraInfo r
             inp = core.VehicleInput(f.jpeg, f.K, T_world_cam, f.T_world_vehicle_lidar, f.stamp_ns)
-            out = core.run_vehicle(self.cfg, loaded[1], inp, feature)
+            out = core.run_vehicle(self.cfg, loaded[1], inp, feature, image, scales)
             dets, timings = out.detections, dict(out.timings_ms)
             failed = None
         except Exception as e:  # noqa: BLE001 - bad input or a model crash: this frame fails, the node stays up

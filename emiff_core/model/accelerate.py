@@ -2,14 +2,16 @@
 
 `accelerate(half, FastOptions())` returns an eval-mode copy of an InfraHalf or a VehicleHalf with:
   1. fold_bn: every Conv followed by an eval-mode BatchNorm becomes one conv (w' = w·γ/σ, b' = (b-μ)·γ/σ+β);
-  2. channels_last: 2D convs in NHWC and the 3D neck in NDHWC (oneDNN's native layouts), inputs converted
+  2. fold_neck: the 3D neck's convs over thin z (lite: all but the first block) as 2D convs over the
+     volume with z folded into the channels, the same sums (neck_fold.py);
+  3. channels_last: 2D convs in NHWC and the 3D neck in NDHWC (oneDNN's native layouts), inputs converted
      by a pre-hook; results are laid out differently, not computed differently;
-  3. jit: the conv-heavy modules (infrastructure: the whole half; vehicle: backbone, FPN, FC decoder,
-     3D neck) traced and frozen per input shape, so oneDNN Graph can fuse conv+bias+add+ReLU. A module
+  4. jit: the conv-heavy modules (infrastructure: the whole half; vehicle: backbone, FPN, FC decoder,
+     multi-scale block, 3D neck, and the MFCs' up-convs and DCN offset convs) traced and frozen per input shape, so oneDNN Graph can fuse conv+bias+add+ReLU. A module
      sees one input shape per camera, so a trace is made once (at warm-up) and reused. The vehicle half
      as a whole does not trace (ViewBatch inputs, data-dependent NMS), hence per module. CPU only (not
-     tried on CUDA, where steps 1-2 apply);
-  4. bf16 (off by default, NOT exact): the conv-heavy modules in bf16 (emiff_core/model/bf16.py), except
+     tried on CUDA, where steps 1-3 apply);
+  5. bf16 (off by default, NOT exact): the conv-heavy modules in bf16 (emiff_core/model/bf16.py), except
      the Conv3d case whose oneDNN bf16 kernel is wrong (GuardedConv3d). Geometry stays float32 anyway
      (voxel.py, head.py run with autocast off). These modules are then not traced.
 Each step's speed-up and max difference: bench/bench_model.py --fast. Offline inference (`emiff eval
@@ -25,6 +27,8 @@ from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 from torch.utils._pytree import tree_flatten, tree_unflatten
 
+from .neck_fold import FoldedNeck
+
 _CONVS = (nn.Conv2d, nn.Conv3d)
 _BNS = (nn.BatchNorm2d, nn.BatchNorm3d)
 
@@ -32,12 +36,13 @@ _BNS = (nn.BatchNorm2d, nn.BatchNorm3d)
 @dataclass(frozen=True)
 class FastOptions:
     fold_bn: bool = True
+    fold_neck: bool = True    # the 3D neck's thin-z convs as 2D convs (neck_fold.py); needs fold_bn
     channels_last: bool = True
     jit: bool = True
     bf16: bool = False        # not exact: changes AP (docs/realtime.md); never on by default
 
 
-EAGER = FastOptions(fold_bn=False, channels_last=False, jit=False)
+EAGER = FastOptions(fold_bn=False, fold_neck=False, channels_last=False, jit=False)
 
 
 def _fuse(conv: nn.Module, bn: nn.Module) -> nn.Module:
@@ -125,7 +130,7 @@ def _trace(module: nn.Module, flat: list[Tensor]):
 
 # which children of each half are traced
 _JIT = {"InfraHalf": None,                                          # None: the whole half
-        "VehicleHalf": ("backbone", "neck", "decoder", "neck3d", "neck3d_i")}   # neck3d_i: EMIFF_BEV
+        "VehicleHalf": ("backbone", "neck", "decoder", "ms_block", "neck3d", "neck3d_i")}   # neck3d_i: EMIFF_BEV
 
 
 def accelerate(half: nn.Module, opts: FastOptions = FastOptions()) -> nn.Module:
@@ -136,10 +141,17 @@ def accelerate(half: nn.Module, opts: FastOptions = FastOptions()) -> nn.Module:
     half = copy.deepcopy(half).eval()
     if opts.fold_bn:
         fold_bn(half)
+    folded = opts.fold_neck and opts.fold_bn
+    if opts.fold_neck and not opts.fold_bn:
+        raise ValueError("FastOptions: fold_neck needs fold_bn")
+    for name in ("neck3d", "neck3d_i") if folded else ():
+        if getattr(half, name, None) is not None:
+            setattr(half, name, FoldedNeck(getattr(half, name), channels_last=opts.channels_last))
     if opts.channels_last:
         for name, child in half.named_children():
             if name in ("neck3d", "neck3d_i"):
-                use_channels_last(child, 3)
+                if not folded:
+                    use_channels_last(child, 3)
             elif name in ("backbone", "neck", "encoder", "decoder", "mfc_v", "mfc_i", "ms_block"):
                 use_channels_last(child, 2)
     skip: tuple[str, ...] = ()
@@ -161,4 +173,10 @@ def accelerate(half: nn.Module, opts: FastOptions = FastOptions()) -> nn.Module:
             child = getattr(half, name, None)
             if child is not None and name not in skip:
                 setattr(half, name, Traced(child))
+        for name in ("mfc_v", "mfc_i"):   # an MFC does not trace whole (its DCNs); its plain convs do
+            mfc = getattr(half, name, None)
+            if mfc is not None:
+                for l in range(len(mfc.upconv)):
+                    mfc.upconv[l] = Traced(mfc.upconv[l])
+                    mfc.dcn[l].dcn.conv_offset = Traced(mfc.dcn[l].dcn.conv_offset)
     return half

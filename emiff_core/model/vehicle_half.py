@@ -18,6 +18,8 @@ that rate, so the fallback is trained rather than extrapolated.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor, nn
 
@@ -31,7 +33,15 @@ from .mca import MFC, mfs
 from .multiscale import MultiScaleBlock
 from .neck3d import ImVoxelNeck
 from .views import ViewBatch
-from .voxel import fuse_volumes, sample_mean, sample_view
+from .voxel import fuse_volumes, sample_masked_mean, sample_mean, sample_view
+
+
+@dataclass(frozen=True)
+class Early:
+    """Stages of a frame computed ahead of it: f_veh = vehicle_feature(img_v) (B, C, H/4, W/4), and
+    infra_scales(f_T) (a list of (B, C, H/4, W/4)); None = compute it in the frame."""
+    f_veh: Tensor | None = None
+    infra_scales: list[Tensor] | None = None
 
 
 class VehicleHalf(nn.Module):
@@ -63,12 +73,18 @@ class VehicleHalf(nn.Module):
             return self.neck(feats, p2_only=True)                               # (B, C, H/4, W/4)
         return torch.stack(self.mfc_v(self.neck(feats)), 0).mean(0)  # (B, C, H/4, W/4)
 
-    def infra_feature(self, f_T: Tensor, f_veh: Tensor | None) -> Tensor:
-        """f_T (B, c, h, w) -> f_inf (B, C, H/4, W/4): decode, rebuild scales, MFC_i, MFS (docs/model.md#fc-feature-compressor, docs/model.md#mca-mfc-and-mfs)."""
+    def infra_scales(self, f_T: Tensor) -> list[Tensor]:
+        """f_T (B, c, h, w) -> the infra scales before MFS: decode, rebuild scales, MFC_i (4 x (B, C, H/4, W/4)),
+        or [decoded f_T] without MCA. Needs no vehicle input: a node runs it as soon as the feature arrives."""
         x = f_T if self.decoder is None else self.decoder(f_T)       # (B, C, H/4, W/4)
+        return [x] if self.mfc_i is None else self.mfc_i(self.ms_block(x))
+
+    def infra_feature(self, f_T: Tensor | None, f_veh: Tensor | None, scales: list[Tensor] | None = None) -> Tensor:
+        """f_T (B, c, h, w) -> f_inf (B, C, H/4, W/4): infra_scales (or the given `scales` of this f_T), then MFS
+        (docs/model.md#fc-feature-compressor, docs/model.md#mca-mfc-and-mfs)."""
+        hats = self.infra_scales(f_T) if scales is None else scales
         if self.mfc_i is None:
-            return x
-        hats = self.mfc_i(self.ms_block(x))                          # 4 x (B, C, H/4, W/4)
+            return hats[0]
         if f_veh is None or not self.cfg.use_mfs:                    # inf_only / mfs off: mean over scales
             return torch.stack(hats, 0).mean(0)
         return mfs(f_veh, hats)
@@ -86,8 +102,10 @@ class VehicleHalf(nn.Module):
         return valid
 
     def features(self, img_v: Tensor | None, view_v: ViewBatch | None, f_T: Tensor | None,
-                 view_i: ViewBatch | None) -> tuple[Tensor | None, Tensor | None]:
-        """The two image features after CCM (each (B, C, H/4, W/4), or None for a side that is absent)."""
+                 view_i: ViewBatch | None, early: "Early | None" = None) -> tuple[Tensor | None, Tensor | None]:
+        """The two image features after CCM (each (B, C, H/4, W/4), or None for a side that is absent).
+        early: stages already computed for these inputs (a node computes them while it waits), same numbers."""
+        early = early or Early()
         cfg = self.cfg
         if cfg.use_vehicle and (img_v is None or view_v is None):
             raise ValueError(f"variant {cfg.variant!r}: img_v and view_v are required")
@@ -95,8 +113,10 @@ class VehicleHalf(nn.Module):
             raise ValueError("variant 'inf_only': f_T is required")
         if f_T is not None and cfg.use_infra and view_i is None:
             raise ValueError("f_T given without view_i (the infrastructure camera)")
-        f_veh = self.vehicle_feature(img_v) if cfg.use_vehicle else None
-        f_inf = self.infra_feature(f_T, f_veh) if (cfg.use_infra and f_T is not None) else None
+        f_veh = None
+        if cfg.use_vehicle:
+            f_veh = self.vehicle_feature(img_v) if early.f_veh is None else early.f_veh
+        f_inf = self.infra_feature(f_T, f_veh, early.infra_scales) if (cfg.use_infra and f_T is not None) else None
         if self.ccm is not None:
             pairs = [(f, v) for f, v in ((f_veh, view_v), (f_inf, view_i)) if f is not None]
             outs = self.ccm([f for f, _ in pairs], [v for _, v in pairs])
@@ -113,6 +133,10 @@ class VehicleHalf(nn.Module):
             keep = self._valid(infra_valid, f_inf.shape[0], f_inf.device)
             all_kept = keep.device.type != "meta" and bool(keep.all())   # the meta device (emiff model) has no values
             return sample_mean([f_veh, f_inf], [view_v, view_i], self.cfg, 2, None if all_kept else keep)
+        if self.cfg.mask_aware_fusion:   # the mean over the views that see each voxel, in one pass (voxel.py)
+            pairs = [(f, v) for f, v in ((f_veh, view_v), (f_inf, view_i)) if f is not None]
+            keep = self._valid(infra_valid, f_inf.shape[0], f_inf.device) if len(pairs) == 2 else None
+            return sample_masked_mean([f for f, _ in pairs], [v for _, v in pairs], self.cfg, keep)
         vols, masks = [], []
         if f_veh is not None:
             vol, mask = sample_view(f_veh, view_v, self.cfg)         # (B, C, X, Y, Z), (B, 1, X, Y, Z)
@@ -142,8 +166,9 @@ class VehicleHalf(nn.Module):
         return (bev + keep * bev_i) / den
 
     def forward(self, img_v: Tensor | None, view_v: ViewBatch | None, f_T: Tensor | None = None,
-                view_i: ViewBatch | None = None, infra_valid: Tensor | None = None) -> HeadOutput:
-        f_veh, f_inf = self.features(img_v, view_v, f_T, view_i)
+                view_i: ViewBatch | None = None, infra_valid: Tensor | None = None,
+                early: "Early | None" = None) -> HeadOutput:
+        f_veh, f_inf = self.features(img_v, view_v, f_T, view_i, early)
         fused = self.fuse(f_veh, view_v, f_inf, view_i, infra_valid)  # (B, C, X, Y, Z) or BEV
         if self.neck3d_i is None:
             fused = self.neck3d(fused)                                 # BEV (B, C3, Y, X)
@@ -151,6 +176,6 @@ class VehicleHalf(nn.Module):
 
     @torch.no_grad()
     def predict(self, img_v: Tensor | None, view_v: ViewBatch | None, f_T: Tensor | None = None,
-                view_i: ViewBatch | None = None, infra_valid: Tensor | None = None):
+                view_i: ViewBatch | None = None, infra_valid: Tensor | None = None, early: "Early | None" = None):
         """Boxes per frame (list of Detections) in vehicle_lidar, after rotated NMS (docs/model.md#3d-neck-head-and-losses)."""
-        return self.head.predict(self.forward(img_v, view_v, f_T, view_i, infra_valid))
+        return self.head.predict(self.forward(img_v, view_v, f_T, view_i, infra_valid, early))

@@ -100,12 +100,47 @@ def sampling_grid(view: ViewBatch, cfg: ModelConfig, dtype: torch.dtype = torch.
         return grid.to(dtype), depth
 
 
+def nearest_pixels(grid: Tensor, h: int, w: int) -> Tensor:
+    """The pixel that grid_sample(mode='nearest', padding_mode='zeros', align_corners=True) reads at each
+    grid point: (B, 1, N, 2) -> (B, N) int64 flat index y*w + x into an (h, w) map, -1 where it reads the zero
+    padding. Found by grid_sample itself on an image of pixel numbers (exact in the grid's float dtype for
+    any map under 2^24 pixels), so it agrees with grid_sample's own rounding bit for bit."""
+    B = grid.shape[0]
+    if h * w >= 2 ** 24:
+        raise ValueError(f"nearest_pixels: a {h}x{w} map has too many pixels to number exactly")
+    numbers = torch.arange(1, h * w + 1, device=grid.device, dtype=grid.dtype).view(1, 1, h, w)
+    got = F.grid_sample(numbers.expand(B, 1, h, w), grid, mode="nearest", padding_mode="zeros",
+                        align_corners=True)                                   # (B, 1, 1, N): number or 0
+    return got.view(B, -1).long() - 1
+
+
+def gather_volume(feat: Tensor, pixels: Tensor, cfg: ModelConfig) -> Tensor:
+    """feat (B, C, h, w) at the voxels' pixels (B, N) from nearest_pixels (N in z, y, x order, -1 = zero)
+    -> (B, C, X, Y, Z), contiguous: the values grid_sample fetches, gathered straight into the volume's order
+    (index h*w is an appended zero pixel, so a voxel reading zero costs no extra pass over the volume)."""
+    B, C, h, w = feat.shape
+    X, Y, Z = cfg.n_voxels
+    px = pixels.view(B, Z, Y, X).permute(0, 3, 2, 1).reshape(B, 1, X * Y * Z)   # voxel order (x, y, z)
+    px = torch.where(px >= 0, px, h * w)
+    flat = torch.cat([feat.reshape(B, C, h * w), feat.new_zeros(B, C, 1)], dim=2)   # (B, C, h*w + 1)
+    return torch.gather(flat, 2, px.expand(B, C, -1)).view(B, C, X, Y, Z)
+
+
+def _xyz(t: Tensor, cfg: ModelConfig) -> Tensor:
+    """(B, N) in (z, y, x) voxel order -> (B, 1, X, Y, Z), contiguous."""
+    X, Y, Z = cfg.n_voxels
+    return t.reshape(t.shape[0], 1, Z, Y, X).permute(0, 1, 4, 3, 2).contiguous()
+
+
 def sample_view(feat: Tensor, view: ViewBatch, cfg: ModelConfig) -> tuple[Tensor, Tensor]:
     """Sample one side's image features at every voxel centre (docs/model.md#voxel-fusion).
 
     feat (Tensor[B, C, h, w]): the side's stride-4 feature map of the padded image.
-    Returns vol (Tensor[B, C, X, Y, Z]) and mask (Tensor[B, 1, X, Y, Z], feat's dtype, 1 where the voxel
-    lands inside the padded image, as grid_sample sees it, and in front of the camera).
+    Returns vol (Tensor[B, C, X, Y, Z], contiguous) and mask (Tensor[B, 1, X, Y, Z], feat's dtype, 1 where the
+    voxel lands inside the padded image, as grid_sample sees it, and in front of the camera).
+    The values are grid_sample's (nearest, zeros outside, align_corners=True), gathered by the pixel index
+    grid_sample picks (nearest_pixels): the same numbers, without grid_sample's C-channel pass and the
+    permutation into (X, Y, Z) afterwards.
     """
     _check_view(feat, view)
     B, C, h, w = feat.shape
@@ -114,44 +149,59 @@ def sample_view(feat: Tensor, view: ViewBatch, cfg: ModelConfig) -> tuple[Tensor
     sdtype = torch.float64 if feat.dtype == torch.float64 else torch.float32
     with full_precision(feat.device):
         grid, depth = sampling_grid(view.to(feat.device), cfg, sdtype)     # (B, 1, N, 2), (B, N)
-        # step 5: nearest, zeros outside, align_corners=True
-        sampled = F.grid_sample(feat.to(sdtype), grid, mode="nearest", padding_mode="zeros",
-                                align_corners=True).to(feat.dtype)            # (B, C, 1, N)
-    # step 6: (N,) is (Z, Y, X) with x fastest -> (B, C, X, Y, Z)
-    vol = sampled.reshape(B, C, Z, Y, X).permute(0, 1, 4, 3, 2)
-    # the pixel grid_sample reads: round((g + 1) / 2 * (size - 1)), same formula and rounding (half to even)
-    ix = torch.round((grid[..., 0] + 1) / 2 * (w - 1)).squeeze(1)          # (B, N)
-    iy = torch.round((grid[..., 1] + 1) / 2 * (h - 1)).squeeze(1)
-    inside = (ix >= 0) & (ix <= w - 1) & (iy >= 0) & (iy <= h - 1) & (depth > 0)
-    mask = inside.to(feat.dtype).reshape(B, 1, Z, Y, X).permute(0, 1, 4, 3, 2)
-    return vol, mask
+        pixels = nearest_pixels(grid, h, w)                                  # (B, N), -1 outside
+    vol = gather_volume(feat, pixels, cfg)                                   # (B, C, X, Y, Z)
+    inside = (pixels >= 0) & (depth > 0)                                     # (B, N) in (z, y, x) order
+    return vol, _xyz(inside.to(feat.dtype), cfg)
+
+
+def sample_masked_mean(feats: list[Tensor], views: list[ViewBatch], cfg: ModelConfig,
+                       keep: Tensor | None = None) -> Tensor:
+    """Mask-aware fusion of one or more views: sum(vol * mask) / max(sum(mask), 1) over the views, the
+    numbers of sample_view + fuse_volumes(mask_aware=True) (a zero may come out as +0 where those give -0),
+    in three passes over the volume instead of a dozen: a voxel outside a view's mask gathers the zero pixel.
+
+    feats: per view (B, C, h, w); keep (B,) bool: False removes the last view of that frame (a missing or
+    dropped infrastructure view), None = all kept. Returns (B, C, X, Y, Z), contiguous.
+    """
+    vols, count = [], None
+    for k, (f, v) in enumerate(zip(feats, views)):
+        _check_view(f, v)
+        sdtype = torch.float64 if f.dtype == torch.float64 else torch.float32
+        with full_precision(f.device):
+            grid, depth = sampling_grid(v.to(f.device), cfg, sdtype)            # (B, 1, N, 2), (B, N)
+            seen = (nearest_pixels(grid, *f.shape[2:]) + 1) * (depth > 0)       # pixel + 1, 0 = unseen
+        if keep is not None and k == len(feats) - 1:
+            seen = seen * keep.to(seen.device, torch.bool)[:, None]
+        vols.append(gather_volume(f, seen - 1, cfg))                           # (B, C, X, Y, Z), 0 unseen
+        count = (seen > 0).to(f.dtype) if count is None else count + (seen > 0).to(f.dtype)
+    out = vols[0]
+    for vol in vols[1:]:
+        out += vol
+    return out.div_(_xyz(count.clamp(min=1), cfg))
 
 
 def sample_mean(feats: list[Tensor], views: list[ViewBatch], cfg: ModelConfig, n_views: int,
                 keep: Tensor | None = None) -> Tensor:
     """The paper's fusion of several views at once: sample_view of each, summed and divided by n_views, as
-    fuse_volumes(mask_aware=False) does, with the same values bit for bit, but in one grid_sample over the
-    views stacked on the batch, the mean taken in the sampled (B, C, N) layout and no masks computed.
+    fuse_volumes(mask_aware=False) does, with the same values bit for bit, but without masks.
 
     feats: per view (B, C, h, w), all the same shape; keep (B,) float: multiplies the last view (a missing
     infrastructure view: 0), None = all kept. Returns (B, C, X, Y, Z), contiguous.
     """
-    B, C, h, w = feats[0].shape
-    X, Y, Z = cfg.n_voxels
+    h, w = feats[0].shape[2:]
     for f, v in zip(feats, views):
         _check_view(f, v)
     sdtype = torch.float64 if feats[0].dtype == torch.float64 else torch.float32
     with full_precision(feats[0].device):
-        grids = [sampling_grid(v.to(f.device), cfg, sdtype)[0] for f, v in zip(feats, views)]   # (B, 1, N, 2)
-        s = F.grid_sample(torch.cat(feats).to(sdtype), torch.cat(grids), mode="nearest", padding_mode="zeros",
-                          align_corners=True).to(feats[0].dtype)               # (n*B, C, 1, N)
-    s = s.reshape(len(feats), B, C, Z * Y * X)
-    last = s[-1] if keep is None else s[-1] * keep.to(s.dtype)[:, None, None]
-    out = s[0].clone()
-    for part in list(s[1:-1]) + [last]:
-        out += part
-    out = out.div_(n_views).reshape(B, C, Z, Y, X)
-    return out.permute(0, 1, 4, 3, 2).contiguous()                             # (B, C, X, Y, Z)
+        pixels = [nearest_pixels(sampling_grid(v.to(f.device), cfg, sdtype)[0], h, w) for f, v in zip(feats, views)]
+    vols = [gather_volume(f, px, cfg) for f, px in zip(feats, pixels)]         # each (B, C, X, Y, Z)
+    if keep is not None:
+        vols[-1] = vols[-1] * keep.to(vols[-1].dtype)[:, None, None, None, None]
+    out = vols[0].clone()
+    for vol in vols[1:]:
+        out += vol
+    return out.div_(n_views)
 
 
 def fuse_volumes(vols: list[Tensor], masks: list[Tensor], mask_aware: bool,

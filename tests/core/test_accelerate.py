@@ -13,7 +13,8 @@ from emiff_core.model.detector import EmiffDetector
 from emiff_core.model.summary import example_batch
 
 TOL = 1e-4
-STEPS = [FastOptions(channels_last=False, jit=False), FastOptions(jit=False), FastOptions()]
+STEPS = [FastOptions(fold_neck=False, channels_last=False, jit=False), FastOptions(channels_last=False, jit=False),
+         FastOptions(jit=False), FastOptions()]
 
 
 def random_bn_stats(model: nn.Module, seed: int) -> None:
@@ -57,7 +58,7 @@ def max_diff(a, b) -> float:
     return max(d + [float((getattr(a, k) - getattr(b, k)).abs().max()) for k in ("reg", "dir")])
 
 
-@pytest.mark.parametrize("opts", STEPS, ids=["fold_bn", "channels_last", "jit"])
+@pytest.mark.parametrize("opts", STEPS, ids=["fold_bn", "fold_neck", "channels_last", "jit"])
 def test_fast_equals_eager_both_halves(model, batch, opts):
     with torch.no_grad():
         f_T = model.infra(batch.inf_img)
@@ -74,6 +75,23 @@ def test_fast_equals_eager_both_halves(model, batch, opts):
         assert len(w) == len(g)
         np.testing.assert_allclose(g.boxes, w.boxes, atol=TOL)
         np.testing.assert_allclose(g.scores, w.scores, atol=TOL)
+
+
+def test_stages_computed_ahead_give_the_same_numbers(model, batch):
+    """What a node computes while a frame waits (f_veh, the infra scales) gives bit-identical head maps."""
+    from emiff_core.model.vehicle_half import Early
+    for half in (model.vehicle, accelerate(model.vehicle)):
+        with torch.no_grad():
+            f_T = model.infra(batch.inf_img)
+            ref = half(batch.veh_img, batch.veh, f_T, batch.inf)
+            early = Early(half.vehicle_feature(batch.veh_img), half.infra_scales(f_T))
+            got = half(batch.veh_img, batch.veh, f_T, batch.inf, early=early)
+            only_veh = half(batch.veh_img, batch.veh, f_T, batch.inf, early=Early(f_veh=early.f_veh))
+        for k in ("cls", "reg", "dir"):
+            assert torch.equal(getattr(got, k), getattr(ref, k)) and torch.equal(getattr(only_veh, k), getattr(ref, k))
+        with torch.no_grad():   # and they are really used: a wrong f_veh changes the output
+            wrong = half(batch.veh_img, batch.veh, f_T, batch.inf, early=Early(f_veh=early.f_veh * 0))
+        assert not torch.equal(wrong.cls, ref.cls)
 
 
 def test_vehicle_only_fast_equals_eager(model, batch):

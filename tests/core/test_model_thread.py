@@ -46,3 +46,31 @@ def test_call_reraises_and_a_failed_job_stops_the_thread_for_check():
     mt._thread.join(30)
     with pytest.raises(RuntimeError, match="model thread stopped: IndexError"):
         mt.check()
+
+
+def test_work_ahead_runs_only_when_no_frame_waits_and_is_bounded():
+    import time
+    gate, seen = threading.Event(), []
+    mt = ModelThread(lambda: None, ahead_max=3)
+    mt.submit(lambda model: gate.wait(30))          # hold the thread while the queues fill
+    for k in range(4):
+        mt.submit_ahead(lambda model, k=k: seen.append(("ahead", k)))
+    mt.submit(lambda model: seen.append(("frame", 0)))
+    gate.set()
+    t0 = time.monotonic()
+    while len(seen) < 4 and time.monotonic() - t0 < 30:
+        time.sleep(0.01)
+    mt.close()
+    # the frame first, although queued last; of the four ahead jobs the newest three (ahead_max=3), in order
+    assert seen == [("frame", 0), ("ahead", 1), ("ahead", 2), ("ahead", 3)]
+
+
+def test_close_drops_work_ahead_but_finishes_frames():
+    gate, seen = threading.Event(), []
+    mt = ModelThread(lambda: None)
+    mt.submit(lambda model: gate.wait(30))
+    mt.submit_ahead(lambda model: seen.append("ahead"))
+    mt.submit(lambda model: seen.append("frame"))
+    threading.Timer(0.2, gate.set).start()
+    mt.close()
+    assert seen == ["frame"]

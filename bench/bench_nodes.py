@@ -1,6 +1,6 @@
 """Node overhead and end-to-end latency at a preset (default lite), two node processes on this machine.
 
-    .venv/bin/python bench/bench_nodes.py [--preset lite] [--pairs 8] [--checkpoint CK] [--data ROOT] [--no-fast] [--no-ahead] [--json]
+    .venv/bin/python bench/bench_nodes.py [--preset lite] [--pairs 8] [--checkpoint CK] [--data ROOT] [--no-fast] [--no-ahead] [--bf16] [--json]
 
 Frames go one at a time (the next pair is published when the previous detections arrived), so each number
 is one frame's own cost, not queueing. Two phases of --pairs pairs each, the same two node processes:
@@ -104,15 +104,15 @@ def pair_inputs(bus: Bus, k: int):
 class Plain:
     """Both halves loaded and warmed up on this thread (fast as the nodes, and eager for exact_max_diff)."""
 
-    def __init__(self, ck, fast: bool, wire: str, threads: int):
+    def __init__(self, ck, fast: bool, wire: str, threads: int, bf16: bool = False):
         import torch
         from emiff_core.device import torch_threads
         from emiff_infra_node import core as ic
         from emiff_vehicle_node import core as vc
         torch.set_num_threads(torch_threads(threads))     # as many as each node
         self.ic, self.vc, self.wire = ic, vc, ic.parse_wire(wire, False)
-        self.cfg, self.infra = ic.load_model(str(ck), "", "cpu", fast=fast, warm=True)
-        _, self.vehicle = vc.load_model(str(ck), "", "cpu", fast=fast, warm=True)
+        self.cfg, self.infra = ic.load_model(str(ck), "", "cpu", fast=fast, warm=True, bf16=bf16)
+        _, self.vehicle = vc.load_model(str(ck), "", "cpu", fast=fast, warm=True, bf16=bf16)
         _, self.infra_eager = ic.load_model(str(ck), "", "cpu", warm=True)
         _, self.vehicle_eager = vc.load_model(str(ck), "", "cpu", warm=True)
         self.ms = {"infra": [], "vehicle": []}
@@ -154,11 +154,11 @@ def run(a, work: Path) -> dict:
     if len(bus.pairs) < n:
         raise SystemExit(f"{root}: {len(bus.pairs)} pairs, the two phases need {n} (2 x --pairs)")
     logs = {k: work / f"{k}.log" for k in ("infra", "vehicle")}
-    common = {"checkpoint": ck, "fast": str(a.fast).lower(), "threads": a.node_threads}
+    common = {"checkpoint": ck, "fast": str(a.fast).lower(), "threads": a.node_threads, "bf16": str(a.bf16).lower()}
     nodes = {"infra": start_node("infra", env, logs["infra"], {**common, "wire": a.wire}),
              "vehicle": start_node("vehicle", env, logs["vehicle"], {**common, "wait_ms": 60000.0,
                                                                       "ahead": str(a.ahead).lower()})}
-    plain = Plain(ck, a.fast, a.wire, a.node_threads)
+    plain = Plain(ck, a.fast, a.wire, a.node_threads, a.bf16)
     e2e = []
     try:
         for k, p in nodes.items():
@@ -247,13 +247,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fast", action=argparse.BooleanOptionalAction, default=True, help="the nodes' exact fast path")
     p.add_argument("--ahead", action=argparse.BooleanOptionalAction, default=True,
                    help="the vehicle node's stages computed ahead while a frame waits (its ahead parameter)")
+    p.add_argument("--bf16", action="store_true", help="the nodes' (and plain models') bf16 option: NOT exact, "
+                   "so exact_max_diff is then bf16 vs eager")
     p.add_argument("--json", action="store_true", help="end with one JSON line of the headline numbers")
     p.add_argument("--node-threads", type=int, default=0, help="the nodes' threads parameter (0: every core)")
     a = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="bench_nodes_") as d:
         out = run(a, Path(d))
     import torch
-    out.update(preset=a.preset, fast=a.fast, ahead=a.ahead, threads=torch.get_num_threads(), pairs=a.pairs,
+    out.update(preset=a.preset, fast=a.fast, ahead=a.ahead, bf16=a.bf16, threads=torch.get_num_threads(), pairs=a.pairs,
                load_avg_1min=__import__("os").getloadavg()[0])
     if a.json:
         print(json.dumps(out))

@@ -1,6 +1,6 @@
 """Node overhead and end-to-end latency at a preset (default lite), two node processes on this machine.
 
-    .venv/bin/python bench/bench_nodes.py [--preset lite] [--pairs 8] [--checkpoint CK] [--data ROOT] [--no-fast] [--no-ahead] [--bf16] [--json]
+    .venv/bin/python bench/bench_nodes.py [--preset lite] [--pairs 8] [--checkpoint CK] [--data ROOT] [--no-fast] [--ahead] [--bf16] [--json]
 
 Frames go one at a time (the next pair is published when the previous detections arrived), so each number
 is one frame's own cost, not queueing. Two phases of --pairs pairs each, the same two node processes:
@@ -245,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wire", default="fp32")
     p.add_argument("--domain", type=int, default=57, help="ROS_DOMAIN_ID for this run (1..101)")
     p.add_argument("--fast", action=argparse.BooleanOptionalAction, default=True, help="the nodes' exact fast path")
-    p.add_argument("--ahead", action=argparse.BooleanOptionalAction, default=True,
+    p.add_argument("--ahead", action=argparse.BooleanOptionalAction, default=False,
                    help="the vehicle node's stages computed ahead while a frame waits (its ahead parameter)")
     p.add_argument("--bf16", action="store_true", help="the nodes' (and plain models') bf16 option: NOT exact, "
                    "so exact_max_diff is then bf16 vs eager")

@@ -14,7 +14,8 @@
     fast: true                # the exact fast path (BN folding, channels_last, jit; = eager within 1e-4)
     bf16: false               # conv-heavy modules in bf16: faster, NOT exact (docs/realtime.md); needs fast
     threads: 0                # torch threads of the model thread, 0 = every core this process may use
-    ahead: true               # compute a frame's image stage / a feature's scales as each arrives (same numbers)
+    ahead: false              # compute a frame's image stage / a feature's scales as each arrives (same numbers;
+                              # for a node on its own cores, not sharing them with the infrastructure node)
     max_age_ms: 200.0         # a feature serves a vehicle frame when |stamp difference| <= this   (runtime)
     wait_ms: 300.0            # how long a frame waits for a not-yet-used feature before it goes on
                               # (re-using the newest one within max_age, else vehicle-only)     (runtime)

@@ -65,8 +65,9 @@ PARAMS = (
     Param("fast", True, "the exact fast path (BN folding, channels_last, jit; equal to eager within 1e-4)"),
     Param("bf16", False, "conv-heavy modules in bf16: faster, NOT exact (docs/realtime.md); needs fast"),
     Param("threads", 0, "torch threads of the model thread, 0 = every core this process may use", at_least(0)),
-    Param("ahead", True, "compute a frame's image stage and a feature's scales as soon as each arrives, while "
-          "the frame waits for its partner (the same numbers; docs/realtime.md)"),
+    Param("ahead", False, "compute a frame's image stage and a feature's scales as soon as each arrives, while "
+          "the frame waits for its partner (the same numbers); for a node on its own cores: sharing 2 cores "
+          "with the infrastructure node it competes with it (docs/realtime.md)"),
     Param("max_age_ms", 200.0, "a feature serves a frame when |stamp difference| <= this", at_least(0.0), True),
     Param("wait_ms", 300.0, "how long a frame waits for a feature no earlier frame used", at_least(0.0), True),
     Param("max_pose_gap_ms", 250.0, "vehicle poses around an image stamp may be this far apart", above(0.0), True),

@@ -14,7 +14,7 @@ REPO = Path(__file__).resolve().parents[2]
 def test_bench_nodes_json_line(ros_domain, tiny_set, tmp_path):
     cmd = [sys.executable, str(REPO / "bench" / "bench_nodes.py"), "--preset", "tiny", "--pairs", "3",
            "--checkpoint", str(tiny_set.checkpoint), "--data", str(tiny_set.root), "--node-threads", "1",
-           "--domain", ros_domain["ROS_DOMAIN_ID"], "--json"]
+           "--domain", ros_domain["ROS_DOMAIN_ID"], "--ahead", "--json"]
     out = subprocess.run(cmd, env=ros_domain, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])

@@ -24,7 +24,8 @@ def test_lockstep_online_equals_offline(ros_domain, tiny_set, tmp_path):
     inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
     nodes = {"infra": start_node("infra", ros_domain, tmp_path / "infra.log",
                                  {"checkpoint": ck, "preset": "tiny", "wire": WIRE, "zstd": True}),
-             "vehicle": start_node("vehicle", ros_domain, tmp_path / "vehicle.log", {"checkpoint": ck, "wait_ms": 60000.0})}
+             "vehicle": start_node("vehicle", ros_domain, tmp_path / "vehicle.log",
+                                   {"checkpoint": ck, "wait_ms": 60000.0, "ahead": True})}   # work ahead: same boxes
     replay = Proc("replay", [sys.executable, "-m", "emiff_cli", "replay", str(tiny_set.mcap), "--topics", *inputs,
                              "--lock-step", DETECTIONS, "--rate", "1000", "--wait-subscribers", "120",
                              "--lock-timeout", "120"], ros_domain, tmp_path / "replay.log")
@@ -57,3 +58,6 @@ def test_lockstep_online_equals_offline(ros_domain, tiny_set, tmp_path):
         assert v.fused and v.reason == "fused", v
         assert v.feature_stamp_ns == p.infra_stamp_us * 1000   # the pair's own feature
         assert v.boxes == len(offline[k])
+    ahead = [v for v in by_stamp.values() if v.timings_ms.get("vehicle_feature_ms", 0) > 0
+             or v.timings_ms.get("infra_scales_ms", 0) > 0]
+    assert ahead, "no frame used a stage computed ahead"

@@ -163,7 +163,9 @@ def accelerate(half: nn.Module, opts: FastOptions = FastOptions()) -> nn.Module:
     if opts.jit and on_cpu:      # oneDNN Graph is a CPU backend; on CUDA the path is fold_bn + channels_last
         torch.jit.enable_onednn_fusion(True)
         names = _JIT[kind]
-        if names is None and opts.bf16:
+        if names is None and getattr(half, "mfc", None) is not None:   # infra_scales "fpn" (emiff_ccm): its MFC's
+            names = tuple(n for n in ("backbone", "neck", "encoder") if n not in skip)   # DCNs do not trace
+        elif names is None and opts.bf16:
             names = ("encoder",)
         if names is None:
             whole = Traced(half)
@@ -173,7 +175,7 @@ def accelerate(half: nn.Module, opts: FastOptions = FastOptions()) -> nn.Module:
             child = getattr(half, name, None)
             if child is not None and name not in skip:
                 setattr(half, name, Traced(child))
-        for name in ("mfc_v", "mfc_i"):   # an MFC does not trace whole (its DCNs); its plain convs do
+        for name in ("mfc_v", "mfc_i", "mfc"):   # an MFC does not trace whole (its DCNs); its plain convs do
             mfc = getattr(half, name, None)
             if mfc is not None:
                 for l in range(len(mfc.upconv)):

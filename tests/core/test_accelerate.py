@@ -127,9 +127,10 @@ def test_accelerate_rejects_other_modules():
         accelerate(nn.Linear(2, 2))
 
 
-@pytest.mark.parametrize("variant", ["emiff_b", "emiff_bev"])
+@pytest.mark.parametrize("variant", ["emiff_b", "emiff_bev", "emiff_ccm", "emiff_mca", "emiff_mca_ccm"])
 def test_other_variants_fast_equals_eager(variant):
-    """EMIFF_B (no MCA/CCM/FC) and EMIFF_BEV (a second 3D neck, neck3d_i, also accelerated)."""
+    """EMIFF_B (no MCA/CCM/FC), EMIFF_BEV (a second 3D neck, neck3d_i, also accelerated) and the other
+    ablation rows (emiff_ccm's infrastructure half runs an MFC, which does not trace whole)."""
     torch.manual_seed(5)
     m = EmiffDetector(resolve("tiny", variant)).eval()
     random_bn_stats(m, 5)

@@ -164,7 +164,7 @@ def accelerate(half: nn.Module, opts: FastOptions = FastOptions()) -> nn.Module:
         torch.jit.enable_onednn_fusion(True)
         names = _JIT[kind]
         if names is None and getattr(half, "mfc", None) is not None:   # infra_scales "fpn" (emiff_ccm): its MFC's
-            names = tuple(n for n in ("backbone", "neck", "encoder") if n not in skip)   # DCNs do not trace
+            names = ("backbone", "neck", "encoder")                          # DCNs do not trace (skip applies below)
         elif names is None and opts.bf16:
             names = ("encoder",)
         if names is None:

@@ -146,12 +146,13 @@ class VehicleHalf(nn.Module):
             vol, mask = sample_view(f_inf, view_i, self.cfg)
             if f_veh is not None:
                 keep = self._valid(infra_valid, vol.shape[0], vol.device).to(vol.dtype)[:, None, None, None, None]
-                vol, mask = vol * keep, mask * keep
+                vol = vol * keep
             vols.append(vol)
             masks.append(mask)
-        # plain mean (mask_aware off): a missing infra view still counts as a (zero) view, as in training
+        # plain mean (mask-aware fusion returned above): a missing infra view still counts as a (zero) view,
+        # as in training
         n_views = 2 if (self.cfg.use_infra and self.cfg.use_vehicle) else 1
-        return fuse_volumes(vols, masks, self.cfg.mask_aware_fusion, n_views=n_views)
+        return fuse_volumes(vols, masks, mask_aware=False, n_views=n_views)
 
     def fuse_bev(self, f_veh: Tensor, view_v: ViewBatch, f_inf: Tensor | None, view_i: ViewBatch | None,
                  infra_valid: Tensor | None) -> Tensor:

@@ -11,21 +11,25 @@ from tests.nodes.harness import (DIAGNOSTICS, FEATURE, INFRA_INPUTS, VEHICLE_INP
 WAIT_MS = 8000.0      # as in test_infra_restart: room for a loaded 2-core machine
 
 
+def up(proc, name: str, bus: Bus, tmp_path) -> None:
+    """Until the node logged ready and our publishers of its inputs are matched."""
+    wait_ready(proc, tmp_path / f"{name}.log")
+    bus.wait_matched(INFRA_INPUTS if name == "infra" else VEHICLE_INPUTS)
+
+
 def test_vehicle_node_started_after_the_feature_still_fuses(ros_domain, tiny_set, tmp_path):
     ck = str(tiny_set.checkpoint)
     bus = Bus(ros_domain, tiny_set.mcap)
     infra = start_node("infra", ros_domain, tmp_path / "infra.log", {"checkpoint": ck})
     vehicle = None
     try:
-        wait_ready(infra, tmp_path / "infra.log")
-        bus.wait_matched(INFRA_INPUTS)
+        up(infra, "infra", bus, tmp_path)
         bus.publish_pair(0, sides=("infrastructure",))
         feats = bus.wait_count(FEATURE, 1, timeout_s=120)
         assert feats[0].stamp_ns == bus.infra_stamp(0)           # the feature is out: no vehicle node yet
         vehicle = start_node("vehicle", ros_domain, tmp_path / "vehicle.log",
                              {"checkpoint": ck, "wait_ms": WAIT_MS, "max_age_ms": 200.0})
-        wait_ready(vehicle, tmp_path / "vehicle.log")
-        bus.wait_matched(VEHICLE_INPUTS)
+        up(vehicle, "vehicle", bus, tmp_path)
         stamp = bus.publish_pair(0, sides=("vehicle",))
         diag = bus.wait_count(DIAGNOSTICS, 1, timeout_s=120, name="emiff_vehicle_node")[-1]
         d = vehicle_diag(diag)
@@ -48,15 +52,13 @@ def test_a_late_vehicle_node_gets_only_the_newest_feature(ros_domain, tiny_set, 
     infra = start_node("infra", ros_domain, tmp_path / "infra.log", {"checkpoint": ck})
     vehicle = None
     try:
-        wait_ready(infra, tmp_path / "infra.log")
-        bus.wait_matched(INFRA_INPUTS)
+        up(infra, "infra", bus, tmp_path)
         for k in (0, 1):
             bus.publish_pair(k, sides=("infrastructure",))
             bus.wait_count(FEATURE, k + 1, timeout_s=120)
         vehicle = start_node("vehicle", ros_domain, tmp_path / "vehicle.log",
                              {"checkpoint": ck, "wait_ms": 1000.0, "max_age_ms": 200.0})
-        wait_ready(vehicle, tmp_path / "vehicle.log")
-        bus.wait_matched(VEHICLE_INPUTS)
+        up(vehicle, "vehicle", bus, tmp_path)
         got = []
         for k in (0, 1):
             bus.publish_pair(k, sides=("vehicle",))

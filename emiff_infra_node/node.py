@@ -2,7 +2,9 @@
 
 A thin rclpy shell around core.py. The roadside camera is static in `world`: each image is run with the
 latest camera_info and the latest camera pose received (a driver's camera_info at every image, a pose
-published once or now and then); an image before either has arrived is skipped with one log line.
+published once or now and then). An image that comes before either (the three topics are matched and
+delivered independently, so the first image can overtake its camera_info) is held, the newest one only,
+and run as soon as both have arrived; an older held image it replaces is skipped with one log line.
 Stamp of the feature = infrastructure image stamp. Topic names are relative (`-r __ns:=/rsu7` moves them).
 
     python -m emiff_infra_node --ros-args -p checkpoint:=CK.pt -p preset:=lite -p device:=cpu -p wire:=fp32
@@ -71,6 +73,7 @@ class InfraNode(Node):
         self.T_world_cam = None   # the latest camera pose
         self.seq = 0
         self.skipped = 0
+        self.held = None          # the newest image that came before camera_info and pose (run when both are in)
         self.busy_s = 0.0    # time inside callbacks, and inside the model call
         self.model_s = 0.0
         self.io_s = 0.0      # callbacks that ran no frame (camera_info, pose) and diagnostics messages, as the
@@ -108,19 +111,29 @@ class InfraNode(Node):
     def on_info(self, msg: CameraInfo, _t0: float) -> bool:
         K, _, w, h = camera_info_arrays(msg)
         self.info = (K, (w, h), camera_info_r(msg))
-        return False
+        return self.run_held(_t0)
 
     def on_pose(self, msg: PoseStamped, _t0: float) -> bool:
         self.T_world_cam = pose_to_T(msg)
-        return False
+        return self.run_held(_t0)
+
+    def run_held(self, t0: float) -> bool:
+        """The image held for camera_info and pose, once both are in."""
+        if self.held is None or self.info is None or self.T_world_cam is None:
+            return False
+        msg, self.held = self.held, None
+        return self.on_image(msg, t0)
 
     def on_image(self, msg: CompressedImage, t0: float) -> bool:
         stamp = stamp_to_ns(msg.header.stamp)
         if self.info is None or self.T_world_cam is None:
-            self.skipped += 1
-            missing = " and ".join(n for n, v in (("camera_info", self.info), ("camera pose", self.T_world_cam)) if v is None)
-            self.get_logger().warning(f"image at stamp {stamp} skipped: no {missing} received yet "
-                                      f"({self.skipped} skipped so far)")
+            if self.held is not None:
+                self.skipped += 1
+                missing = " and ".join(n for n, v in (("camera_info", self.info), ("camera pose", self.T_world_cam))
+                                       if v is None)
+                self.get_logger().warning(f"image at stamp {stamp_to_ns(self.held.header.stamp)} skipped: no "
+                                          f"{missing} received yet ({self.skipped} skipped so far)")
+            self.held = msg
             return False
         try:
             T_world_cam = join_camera(self.T_world_cam, self.info[2])   # exact affine camera: pose + CameraInfo r

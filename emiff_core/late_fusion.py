@@ -115,6 +115,20 @@ def merge(veh_boxes: np.ndarray, veh_scores: np.ndarray, inf_boxes: np.ndarray,
     return boxes, scores
 
 
+def move_boxes(boxes: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """(N, 7) boxes in one vehicle_lidar frame, M (4, 4) = that frame -> another (inv(T_world<-new) ·
+    T_world<-old) -> the boxes in the other: centres moved, yaw turned by M's rotation about z (a 7-dof box
+    stays upright). M exactly the identity (the roadside used the vehicle's own pose) returns them unchanged."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    M = np.asarray(M, np.float64)
+    if np.array_equal(M, np.eye(4)):
+        return boxes.copy()
+    out = boxes.copy()
+    out[:, :3] = boxes[:, :3] @ M[:3, :3].T + M[:3, 3]
+    out[:, 6] = boxes[:, 6] + np.arctan2(M[1, 0], M[0, 0])
+    return out
+
+
 @torch.no_grad()
 def predict_late_fusion(veh_model, inf_model, pairs, device, out_dir=None, pose_noise_m: float = 0.0,
                         seed: int = 0, progress: bool = True) -> dict:

@@ -19,7 +19,8 @@ from emiff_core.data.pipeline import decode_image, keep_ratio_size, padded_size,
 from emiff_core.model.config import ModelConfig
 from emiff_core.model.detections import Detections
 from emiff_core.model.vehicle_half import Early, VehicleHalf
-from emiff_core.model.views import ViewBatch
+from emiff_core.model.views import extrinsic, view_batch  # noqa: F401  (used here and by callers)
+from msg_codec.box_frame import BoxFrame, decode_boxes, is_box_format
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE, Limits, decode_frame
 
 
@@ -71,11 +72,6 @@ def warm_up(cfg: ModelConfig, model: VehicleHalf) -> None:
         run_vehicle(cfg, model, inp, f)
 
 
-def extrinsic(T_world_cam: np.ndarray, T_world_vehicle_lidar: np.ndarray) -> np.ndarray:
-    """(4, 4) float64 vehicle_lidar -> camera: inv(T_world_cam) · T_world_vehicle_lidar."""
-    return np.linalg.inv(np.asarray(T_world_cam, np.float64)) @ np.asarray(T_world_vehicle_lidar, np.float64)
-
-
 @dataclass(frozen=True)
 class InfraFeature:
     """A decoded, checked feature frame, ready for the vehicle half."""
@@ -87,6 +83,15 @@ class InfraFeature:
     T_world_cam: np.ndarray         # (4, 4) float64
     stamp_ns: int
     payload_bytes: int              # scales + tensor as stored (what the link carried besides the header)
+    frame_bytes: int
+
+
+@dataclass(frozen=True)
+class InfraBoxes:
+    """A decoded, checked box frame of the late-fusion wire (`wire:=boxes` at the roadside)."""
+    boxes: BoxFrame
+    stamp_ns: int
+    payload_bytes: int              # the boxes as sent (64 B each)
     frame_bytes: int
 
 
@@ -130,24 +135,36 @@ def load_verifier(trusted_keys: str, window_ms: float):
     return Verifier(keys, int(window_ms * 1e6))
 
 
-def decode_feature_msg(fmt: str, data: bytes, cfg: ModelConfig, verifier=None) -> InfraFeature:
-    """A feature message (format, data): signature checked first when `verifier` is set, then decode_feature,
-    then the replay window (a frame is admitted only once it decoded). frame_bytes counts the signature."""
+def decode_boxes_frame(data: bytes, cfg: ModelConfig) -> InfraBoxes:
+    """Box frame bytes (untrusted) -> InfraBoxes; only a veh_only model merges boxes (late fusion)."""
+    if cfg.variant != "veh_only":
+        raise FeatureMismatch(f"a box frame (late fusion, wire boxes) came, but this node's checkpoint is variant "
+                              f"{cfg.variant!r}: late fusion merges with a veh_only checkpoint's boxes")
+    fr = decode_boxes(data)
+    return InfraBoxes(fr, int(fr.stamp_ns), 64 * len(fr), len(data))
+
+
+def decode_feature_msg(fmt: str, data: bytes, cfg: ModelConfig, verifier=None) -> InfraFeature | InfraBoxes:
+    """A feature message (format, data): signature checked first when `verifier` is set, then decode_feature
+    (or decode_boxes_frame for the late-fusion format), then the replay window (a frame is admitted only once
+    it decoded). frame_bytes counts the signature."""
+    decode = decode_boxes_frame if is_box_format(fmt) else decode_feature
     if verifier is None:
-        return decode_feature(data, cfg)
+        return decode(data, cfg)
     frame, kid = verifier.verify(data, fmt)
-    feature = decode_feature(frame, cfg)
+    feature = decode(frame, cfg)
     verifier.admit(kid, feature.stamp_ns)
     return replace(feature, frame_bytes=len(data))
 
 
-def view_batch(K: np.ndarray, E: np.ndarray, scale_wh, img_w: int, pad_hw, device) -> ViewBatch:
-    """One camera of one frame as the model's ViewBatch (B = 1, no flip at test time)."""
-    return ViewBatch(K=torch.tensor(np.asarray(K)[None], dtype=torch.float32),              # (1, 3, 3)
-                     E=torch.tensor(np.asarray(E)[None], dtype=torch.float32),              # (1, 4, 4)
-                     scale=torch.tensor([list(scale_wh)], dtype=torch.float32),             # (1, 2)
-                     flip=torch.zeros(1, dtype=torch.bool), img_w=torch.tensor([float(img_w)]),
-                     pad_hw=(int(pad_hw[0]), int(pad_hw[1]))).to(device)
+def late_fuse(dets: Detections, infra: InfraBoxes, T_world_vehicle_lidar: np.ndarray) -> Detections:
+    """The vehicle's own boxes merged with the roadside's (emiff_core/late_fusion.py), these moved from the
+    vehicle frame they were detected in (the pose the roadside used) into this frame's."""
+    from emiff_core.late_fusion import merge, move_boxes
+    fr = infra.boxes
+    M = np.linalg.inv(np.asarray(T_world_vehicle_lidar, np.float64)) @ fr.T_world_vehicle_lidar
+    boxes, scores = merge(dets.boxes, dets.scores, move_boxes(fr.boxes, M), fr.scores)
+    return Detections(boxes, scores)
 
 
 @dataclass(frozen=True)
@@ -207,10 +224,11 @@ def infra_scales(cfg: ModelConfig, model: VehicleHalf, feature: InfraFeature) ->
 
 
 @torch.no_grad()
-def run_vehicle(cfg: ModelConfig, model: VehicleHalf, inp: VehicleInput, feature: InfraFeature | None,
+def run_vehicle(cfg: ModelConfig, model: VehicleHalf, inp: VehicleInput, feature: "InfraFeature | InfraBoxes | None",
                 image: VehicleImage | None = None, scales: tuple[list[torch.Tensor], float] | None = None
                 ) -> VehicleOutput:
-    """Detections in vehicle_lidar for one frame; feature None = vehicle-only (VehicleHalf's fallback).
+    """Detections in vehicle_lidar for one frame; feature None = vehicle-only (VehicleHalf's fallback);
+    InfraBoxes (late fusion, a veh_only model) = this frame's own boxes merged with the roadside's.
     image (prepare_vehicle_image of inp.jpeg) and scales (infra_scales of feature): stages computed ahead,
     the same numbers; their times come back in timings_ms (vehicle_feature_ms, infra_scales_ms)."""
     dev = next(model.parameters()).device
@@ -221,7 +239,9 @@ def run_vehicle(cfg: ModelConfig, model: VehicleHalf, inp: VehicleInput, feature
                         image.img_w, image.pad_hw, dev)
     f_T, view_i = None, None
     timings = dict(image.timings_ms)
-    if feature is not None and cfg.use_infra:
+    if isinstance(feature, InfraBoxes):
+        scales = None
+    elif feature is not None and cfg.use_infra:
         f_T = torch.from_numpy(feature.f_T).to(dev)                                      # (1, c, h, w)
         E_i = extrinsic(feature.T_world_cam, inp.T_world_vehicle_lidar)
         view_i = view_batch(feature.K, E_i, feature.scale_wh, feature.img_w, feature.pad_hw, dev)
@@ -232,6 +252,8 @@ def run_vehicle(cfg: ModelConfig, model: VehicleHalf, inp: VehicleInput, feature
     t1 = time.perf_counter()
     early = Early(image.f_veh, scales[0] if scales is not None else None)
     dets = model.predict(image.x, view_v, f_T, view_i, early=early)[0]
+    if isinstance(feature, InfraBoxes):                               # late fusion: merge the roadside's boxes
+        dets = late_fuse(dets, feature, inp.T_world_vehicle_lidar)
     t2 = time.perf_counter()
     timings["prepare_ms"] += 1e3 * (t1 - t0)
     timings["model_ms"] = 1e3 * (t2 - t1)

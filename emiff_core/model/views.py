@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -42,3 +43,17 @@ class ViewBatch:
     @property
     def batch_size(self) -> int:
         return self.K.shape[0]
+
+
+def extrinsic(T_world_cam: np.ndarray, T_world_vehicle_lidar: np.ndarray) -> np.ndarray:
+    """(4, 4) float64 vehicle_lidar -> camera: inv(T_world_cam) · T_world_vehicle_lidar."""
+    return np.linalg.inv(np.asarray(T_world_cam, np.float64)) @ np.asarray(T_world_vehicle_lidar, np.float64)
+
+
+def view_batch(K: np.ndarray, E: np.ndarray, scale_wh, img_w: int, pad_hw, device) -> ViewBatch:
+    """One camera of one frame as the model's ViewBatch (B = 1, no flip at test time)."""
+    return ViewBatch(K=torch.tensor(np.asarray(K)[None], dtype=torch.float32),              # (1, 3, 3)
+                     E=torch.tensor(np.asarray(E)[None], dtype=torch.float32),              # (1, 4, 4)
+                     scale=torch.tensor([list(scale_wh)], dtype=torch.float32),             # (1, 2)
+                     flip=torch.zeros(1, dtype=torch.bool), img_w=torch.tensor([float(img_w)]),
+                     pad_hw=(int(pad_hw[0]), int(pad_hw[1]))).to(device)

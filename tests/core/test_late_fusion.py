@@ -59,3 +59,19 @@ def test_one_to_one_and_empty_sides():
 
 def test_transmitted_bytes_as_the_toolkits_channel():
     assert transmitted_bytes(0) == 72 and transmitted_bytes(1) == 72 and transmitted_bytes(4) == 288
+
+
+def test_move_boxes_follows_the_frames():
+    from emiff_core.late_fusion import move_boxes
+    rng = np.random.default_rng(4)
+    boxes = np.concatenate([rng.normal(0, 20, (6, 3)), rng.uniform(1, 5, (6, 3)), rng.uniform(-3, 3, (6, 1))], 1)
+    assert np.array_equal(move_boxes(boxes, np.eye(4)), boxes)         # the roadside used this very pose
+    a = 0.3
+    M = np.eye(4)
+    M[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    M[:3, 3] = [1.5, -2.0, 0.1]
+    moved = move_boxes(boxes, M)
+    # every corner moves with M: the moved box's corners are M applied to the old box's corners
+    old = corners_mmdet3d(boxes).reshape(-1, 3)
+    want = (old @ M[:3, :3].T + M[:3, 3]).reshape(-1, 8, 3)
+    np.testing.assert_allclose(corners_mmdet3d(moved), want, atol=1e-9)

@@ -185,7 +185,7 @@ class Run:
             for proc in first[1:] + recorders:
                 L.start(proc)
             for proc in first[1:]:
-                if not wait_for_line(proc.log, "ready:", 600, L.stop, lambda p=proc: p.popen.poll() is None):
+                if not wait_for_line(proc.log, "]: ready:", 600, L.stop, lambda p=proc: p.popen.poll() is None):
                     self.interrupted(L)
                     raise DemoError(f"{proc.name} node did not get ready; see {proc.log}")
             self.start_at_ns = time.time_ns() + int(REPLAY_LEAD_S * 1e9)

@@ -166,6 +166,17 @@ def start_node(kind: str, env: dict[str, str], log: Path, params: dict, ros_args
                                 cwd=REPO, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
 
 
+def lockstep_replay(mcap: Path, env: dict[str, str], log: Path):
+    """`emiff replay` of every input topic of `mcap` in lock-step with the detections (the next pair is
+    played once the previous pair's detections are out), as an emiff_cli.launch.Proc to run."""
+    from emiff_cli.launch import Proc
+    from replay.convert import GT_BOXES, TOPIC_TYPES
+    inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
+    return Proc("replay", [sys.executable, "-m", "emiff_cli", "replay", str(mcap), "--topics", *inputs,
+                           "--lock-step", DETECTIONS, "--rate", "1000", "--wait-subscribers", "120",
+                           "--lock-timeout", "120"], env, log)
+
+
 def wait_for_line(path: Path, text: str, timeout_s: float, alive=None) -> bool:
     """True once `text` appears in the log file `path` (a child's readiness line), False on timeout or when
     `alive()` turns False."""
@@ -180,7 +191,7 @@ def wait_for_line(path: Path, text: str, timeout_s: float, alive=None) -> bool:
 
 
 def wait_ready(proc: subprocess.Popen, log: Path, timeout_s: float = 120.0) -> None:
-    ok = wait_for_line(log, "ready:", timeout_s, alive=lambda: proc.poll() is None)
+    ok = wait_for_line(log, "]: ready:", timeout_s, alive=lambda: proc.poll() is None)
     assert ok, f"node did not start (rc {proc.poll()}):\n{log.read_text(errors='replace')[-3000:]}"
 
 

@@ -3,8 +3,6 @@ replay + infrastructure node (inf_only) + vehicle node (veh_only) as processes i
 be the offline `emiff eval --late-fusion` ones, frame by frame, with /diagnostics counting the boxes' bytes."""
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 import pytest
 
@@ -55,26 +53,23 @@ def _checkpoint(path, variant):
 
 def test_boxes_wire_online_equals_offline_late_fusion(ros_domain, tiny_set, tmp_path):
     import torch
-    from emiff_cli.launch import Launcher, Proc
+    from emiff_cli.launch import Launcher
     from emiff_core.geometry.boxes import corners_mmdet3d
     from emiff_core.infer import load_model
     from emiff_core.late_fusion import predict_late_fusion
     from msg_codec.markers import marker_array_to_boxes
-    from replay.convert import GT_BOXES, TOPIC_TYPES
-    from tests.nodes.harness import DETECTIONS, DIAGNOSTICS, Bus, start_node, stop, vehicle_diag, wait_ready
+    from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, Bus, lockstep_replay, start_node, stop, vehicle_diag,
+                                     wait_ready)
     veh, inf = _checkpoint(tmp_path / "veh_only.pt", "veh_only"), _checkpoint(tmp_path / "inf_only.pt", "inf_only")
     cpu = torch.device("cpu")
     offline = predict_late_fusion(load_model(veh, cpu), load_model(inf, cpu), tiny_set.pairs, cpu, progress=False)
     want = [offline[p.vehicle_id] for p in tiny_set.pairs]
     assert sum(len(w[2]) for w in want) > 0
     bus = Bus(ros_domain)
-    inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
     nodes = {"infra": start_node("infra", ros_domain, tmp_path / "infra.log", {"checkpoint": str(inf), "wire": "boxes"}),
              "vehicle": start_node("vehicle", ros_domain, tmp_path / "vehicle.log",
                                    {"checkpoint": str(veh), "wait_ms": 60000.0})}
-    replay = Proc("replay", [sys.executable, "-m", "emiff_cli", "replay", str(tiny_set.mcap), "--topics", *inputs,
-                             "--lock-step", DETECTIONS, "--rate", "1000", "--wait-subscribers", "120",
-                             "--lock-timeout", "120"], ros_domain, tmp_path / "replay.log")
+    replay = lockstep_replay(tiny_set.mcap, ros_domain, tmp_path / "replay.log")
     try:
         for name, proc in nodes.items():
             wait_ready(proc, tmp_path / f"{name}.log")

@@ -3,14 +3,10 @@ detections message per vehicle frame, in order, stamp = vehicle stamp, boxes equ
 (fused, int8 per-channel wire with zstd) and /diagnostics saying fused with the pair's own feature."""
 from __future__ import annotations
 
-import sys
-
-
-from emiff_cli.launch import Launcher, Proc
+from emiff_cli.launch import Launcher
 from msg_codec.markers import marker_array_to_boxes
-from replay.convert import GT_BOXES, TOPIC_TYPES
-from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, Bus, assert_same_boxes, start_node, stop, vehicle_diag,
-                                 wait_ready)
+from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, Bus, assert_same_boxes, lockstep_replay, start_node, stop,
+                                 vehicle_diag, wait_ready)
 
 WIRE = "int8-per-channel"
 
@@ -21,14 +17,11 @@ def test_lockstep_online_equals_offline(ros_domain, tiny_set, tmp_path):
     assert all(abs(np.linalg.det(p.E_i[:3, :3]) - 0.81) < 1e-3 for p in tiny_set.pairs)
     bus = Bus(ros_domain)  # listens only: detections and diagnostics
     ck = str(tiny_set.checkpoint)
-    inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
     nodes = {"infra": start_node("infra", ros_domain, tmp_path / "infra.log",
                                  {"checkpoint": ck, "preset": "tiny", "wire": WIRE, "zstd": True}),
              "vehicle": start_node("vehicle", ros_domain, tmp_path / "vehicle.log",
                                    {"checkpoint": ck, "wait_ms": 60000.0, "ahead": True})}   # work ahead: same boxes
-    replay = Proc("replay", [sys.executable, "-m", "emiff_cli", "replay", str(tiny_set.mcap), "--topics", *inputs,
-                             "--lock-step", DETECTIONS, "--rate", "1000", "--wait-subscribers", "120",
-                             "--lock-timeout", "120"], ros_domain, tmp_path / "replay.log")
+    replay = lockstep_replay(tiny_set.mcap, ros_domain, tmp_path / "replay.log")
     try:
         for name, proc in nodes.items():
             wait_ready(proc, tmp_path / f"{name}.log")

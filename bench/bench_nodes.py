@@ -62,8 +62,9 @@ def make_checkpoint(preset: str, path: Path) -> Path:
     torch.manual_seed(0)
     cfg = resolve(preset, score_thr=0.2)
     model = EmiffDetector(cfg)
-    with torch.no_grad():
-        torch.nn.init.normal_(model.vehicle.head.conv_cls.weight, std=30.0)
+    w = model.vehicle.head.conv_cls.weight                 # (2, C3, 1, 1)
+    with torch.no_grad():   # spread scores, as wide at every preset: std 30 at lite's 32 inputs, less at paper's 256
+        torch.nn.init.normal_(w, std=30.0 * (32 / w[0].numel()) ** 0.5)
         model.vehicle.head.conv_cls.bias.fill_(-6.0)
     return save_checkpoint(path, model, cfg)
 
@@ -101,6 +102,13 @@ def pair_inputs(bus: Bus, k: int):
     return inf, veh
 
 
+def canonical(dets):
+    """Boxes and scores sorted by score, then x, then y: boxes of equal score (a random head saturates at 1.0)
+    leave NMS in either order, which is no difference of the numbers."""
+    order = np.lexsort((np.round(dets.boxes[:, 1], 4), np.round(dets.boxes[:, 0], 4), -np.round(dets.scores, 6)))
+    return type(dets)(dets.boxes[order], dets.scores[order])
+
+
 class Plain:
     """Both halves loaded and warmed up on this thread (fast as the nodes, and eager for exact_max_diff)."""
 
@@ -128,8 +136,8 @@ class Plain:
         ref_i = self.ic.run_infra(self.cfg, self.infra_eager, inp_i, 0, self.wire)
         f_fast = self.vc.decode_feature(out_i.frame, self.cfg).f_T
         f_ref = self.vc.decode_feature(ref_i.frame, self.cfg).f_T
-        ref_v = self.vc.run_vehicle(self.cfg, self.vehicle_eager, inp_v, feature).detections
-        got = out_v.detections
+        ref_v = canonical(self.vc.run_vehicle(self.cfg, self.vehicle_eager, inp_v, feature).detections)
+        got = canonical(out_v.detections)
         d = float(np.abs(f_fast - f_ref).max())
         if len(got) != len(ref_v):
             d = float("inf")

@@ -37,6 +37,7 @@ def run_node(name: str, make_node, setup_error: type[Exception], args: list[str]
     """ros2/examples style main of a node process: the SHM profile, init, spin (`threads` > 1: a
     MultiThreadedExecutor), tear down in finally. SIGINT/SIGTERM -> 0; a `setup_error` (a bad parameter)
     -> its one line on stderr and 2. rclpy is imported here, after the profile is set."""
+    import gc
     import sys
     use_shm_profile()  # before rclpy.init: Fast DDS reads it when the participant is made (docs/architecture.md#large-messages-and-shared-memory)
     import rclpy
@@ -45,6 +46,11 @@ def run_node(name: str, make_node, setup_error: type[Exception], args: list[str]
     node = None
     try:
         node = make_node()
+        # start-up objects (torch, the model, rclpy) leave the collector's generations, so that a collection
+        # during a frame walks only what the frames made (docs/realtime.md: infra frames without it had
+        # 25-33 ms outliers against 22.3-22.4 with it, 3 interleaved runs each)
+        gc.collect()
+        gc.freeze()
         rclpy.spin(node, executor=MultiThreadedExecutor(num_threads=threads) if threads > 1 else None)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone-weights", default=None, metavar="FILE",
                    help="torchvision-format ResNet state dict (e.g. ImageNet resnet50 .pth) loaded into every backbone "
                         "(weights_only; the paper fine-tunes ImageNet weights)")
+    p.add_argument("--init-from", default=None, metavar="CK",
+                   help="warm start: copy every tensor of this EMIFF checkpoint whose name and shape match (the rest "
+                        "keeps its init), e.g. a compression point from the trained model with its own FC")
     p.add_argument("--val-every", type=int, default=None,
                    help="validate every N epochs and keep OUT/best.pt by val car AP_3D@0.5 (the official save_best); "
                         "0 = never (default: 1 for the paper presets, else 0)")

@@ -216,6 +216,24 @@ def load_backbones(model: nn.Module, path: str) -> int:
     return len(nets)
 
 
+def init_from(model: nn.Module, path: str) -> tuple[int, int]:
+    """Warm start: every tensor of an EMIFF checkpoint whose name and shape match the model is copied in
+    (a compression sweep point keeps the trained backbone, MCA, CCM, neck and head, and starts its own FC);
+    -> (tensors copied, model tensors left at their init). One-line errors."""
+    from emiff_core.checkpoint import CheckpointError, load_checkpoint
+    try:
+        _, state, _ = load_checkpoint(path)
+    except CheckpointError as e:
+        raise ValueError(f"--init-from {e}") from None
+    own = model.state_dict()
+    take = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    if not take:
+        raise ValueError(f"--init-from {path}: no tensor of it matches this model (another preset?)")
+    own.update({k: v.to(own[k].dtype) for k, v in take.items()})
+    model.load_state_dict(own)
+    return len(take), len(own) - len(take)
+
+
 def setup_run(args) -> tuple[Run, int]:
     """Build the process's Run; -> (run, number of pairs)."""
     apply_recipe_defaults(args)
@@ -231,6 +249,10 @@ def setup_run(args) -> tuple[Run, int]:
     model = make_model(cfg, args.wire)
     if args.backbone_weights and not args.resume:
         load_backbones(model, args.backbone_weights)
+    if getattr(args, "init_from", None) and not args.resume:
+        copied, fresh = init_from(model, args.init_from)
+        if rank == 0:
+            print(f"--init-from {args.init_from}: {copied} tensors copied, {fresh} left at their init", flush=True)
     model = model.to(device)
     ddp = model
     if world > 1:  # find_unused_parameters as the official config (docs/model.md#input-and-schedule)

@@ -192,3 +192,14 @@ def test_resume_refuses_a_checkpoint_with_other_parameter_groups(data_root, tmp_
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(path) in err[0] and "'dcn_offset'" in err[0] and "new --out" in err[0], err
     assert path.read_bytes() == before
+
+
+def test_init_from_warm_starts_a_run_from_a_trained_checkpoint(data_root, tmp_path, capsys):
+    src = tmp_path / "src"
+    assert train_main(_args(data_root, src, "--max-steps", "1")) == 0
+    warm = tmp_path / "warm"
+    assert train_main(_args(data_root, warm, "--max-steps", "1", "--init-from", str(src / "last.pt"))) == 0
+    out = capsys.readouterr().out
+    assert f"--init-from {src / 'last.pt'}:" in out and " 0 left at their init" in out   # same config: everything
+    assert train_main(_args(data_root, tmp_path / "bad", "--init-from", str(tmp_path / "none.pt"))) == 1
+    assert "--init-from" in capsys.readouterr().err

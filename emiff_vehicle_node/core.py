@@ -16,11 +16,12 @@ import torch
 
 from emiff_core.checkpoint import CheckpointError, load_half_checkpoint
 from emiff_core.data.pipeline import decode_image, keep_ratio_size, padded_size, prepare_image
+from emiff_core.late_fusion import merge, move_boxes
 from emiff_core.model.config import ModelConfig
 from emiff_core.model.detections import Detections
 from emiff_core.model.vehicle_half import Early, VehicleHalf
-from emiff_core.model.views import extrinsic, view_batch  # noqa: F401  (used here and by callers)
-from msg_codec.box_frame import BoxFrame, decode_boxes, is_box_format
+from emiff_core.model.views import extrinsic, view_batch
+from msg_codec.box_frame import BOX_BYTES, BoxFrame, decode_boxes, is_box_format
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE, Limits, decode_frame
 
 
@@ -141,7 +142,7 @@ def decode_boxes_frame(data: bytes, cfg: ModelConfig) -> InfraBoxes:
         raise FeatureMismatch(f"a box frame (late fusion, wire boxes) came, but this node's checkpoint is variant "
                               f"{cfg.variant!r}: late fusion merges with a veh_only checkpoint's boxes")
     fr = decode_boxes(data)
-    return InfraBoxes(fr, int(fr.stamp_ns), 64 * len(fr), len(data))
+    return InfraBoxes(fr, int(fr.stamp_ns), BOX_BYTES * len(fr), len(data))
 
 
 def decode_feature_msg(fmt: str, data: bytes, cfg: ModelConfig, verifier=None) -> InfraFeature | InfraBoxes:
@@ -160,7 +161,6 @@ def decode_feature_msg(fmt: str, data: bytes, cfg: ModelConfig, verifier=None) -
 def late_fuse(dets: Detections, infra: InfraBoxes, T_world_vehicle_lidar: np.ndarray) -> Detections:
     """The vehicle's own boxes merged with the roadside's (emiff_core/late_fusion.py), these moved from the
     vehicle frame they were detected in (the pose the roadside used) into this frame's."""
-    from emiff_core.late_fusion import merge, move_boxes
     fr = infra.boxes
     M = np.linalg.inv(np.asarray(T_world_vehicle_lidar, np.float64)) @ fr.T_world_vehicle_lidar
     boxes, scores = merge(dets.boxes, dets.scores, move_boxes(fr.boxes, M), fr.scores)

@@ -30,7 +30,8 @@ def test_node_topics_are_the_project_topic_names():
     the names are the ones docs/nodes.md documents."""
     assert infra_node.TOPICS == {
         "image": "infrastructure/camera/image/compressed", "info": "infrastructure/camera/camera_info",
-        "pose": "infrastructure/camera/pose", "feature": "infrastructure/emiff/feature", "diagnostics": "/diagnostics"}
+        "pose": "infrastructure/camera/pose", "feature": "infrastructure/emiff/feature",
+        "vehicle_pose": "vehicle/pose", "diagnostics": "/diagnostics"}      # vehicle_pose: wire boxes only
     assert vehicle_node.TOPICS == {
         "image": "vehicle/camera/image/compressed", "info": "vehicle/camera/camera_info",
         "cam_pose": "vehicle/camera/pose", "pose": "vehicle/pose", "feature": "infrastructure/emiff/feature",

@@ -24,7 +24,7 @@ from emiff_core.model.infra_half import InfraHalf
 from emiff_core.model.vehicle_half import VehicleHalf
 from emiff_core.model.views import extrinsic, view_batch
 from emiff_infra_node.core import InfraInput, SetupError
-from msg_codec.box_frame import BoxFrame, encode_boxes
+from msg_codec.box_frame import CRC_SIZE, HEADER_SIZE, BoxFrame, encode_boxes
 
 
 @dataclass(frozen=True)
@@ -94,7 +94,7 @@ def load_detector(checkpoint: str, preset: str, device: str, fast: bool = False,
 @dataclass(frozen=True)
 class BoxesOutput:
     frame: bytes
-    n_boxes: int
+    payload_bytes: int          # the boxes as stored (64 B each), as InfraOutput's tensor
     model_ms: float
     timings_ms: dict[str, float]
 
@@ -118,4 +118,4 @@ def run_boxes(det: Detector, inp: InfraInput, pose_stamp_ns: int, T_world_vehicl
     t3 = time.perf_counter()
     ms = {"decode_ms": 1e3 * (td - t0), "prepare_ms": 1e3 * (t1 - td), "model_ms": 1e3 * (t2 - t1),
           "encode_ms": 1e3 * (t3 - t2)}
-    return BoxesOutput(data, len(dets), ms["model_ms"], ms)
+    return BoxesOutput(data, len(data) - HEADER_SIZE - CRC_SIZE, ms["model_ms"], ms)

@@ -29,7 +29,7 @@ from msg_codec.camera import camera_info_arrays, camera_info_r, join_camera, pos
 from msg_codec.diagnostics import INFRA_NODE, InfraFrameStatus
 from msg_codec.errors import CodecError
 from msg_codec import topics
-from msg_codec.box_frame import BOXES_FORMAT, CRC_SIZE as BOX_CRC, HEADER_SIZE as BOX_HEADER
+from msg_codec.box_frame import BOXES_FORMAT
 from msg_codec.feature_frame import frame_to_msg
 from ros_runtime.params import Param, ParamError, at_least, declare, watch
 from ros_runtime.qos import DIAGNOSTICS, FEATURE_PUB, SENSOR_QOS, SENSOR_QOS_PARAM
@@ -110,8 +110,9 @@ class InfraNode(Node):
             subs.append(("vehicle_pose", PoseStamped, self.on_vehicle_pose))
         for key, cls, cb in subs:
             self.create_subscription(cls, TOPICS[key], lambda msg, cb=cb: self._timed(cb, msg), sensor)
-        self.hold_timer = self.create_timer(HOLD_TICK_S, lambda: self._timed(lambda _m, t0: self.run_held(t0), None))
-        self.hold_timer.cancel()   # runs only while an image waits for its vehicle pose
+        if self.boxes:   # runs only while an image waits for its vehicle pose
+            self.hold_timer = self.create_timer(HOLD_TICK_S, lambda: self._timed(lambda _m, t0: self.run_held(t0), None))
+            self.hold_timer.cancel()
         watch(self, PARAMS, self.apply_param)
         self.add_on_set_parameters_callback(self.refuse_wire_mode_change)   # runs before watch's (newest first)
         self.get_logger().info(f"ready: preset {self.cfg.preset} variant {self.cfg.variant} wire {BOXES_FORMAT if self.boxes else self.wire.format} "
@@ -184,21 +185,26 @@ class InfraNode(Node):
             self.hold(msg, f"no {missing} received yet", since)
             return False
         if self.boxes:
-            return self.on_image_boxes(msg, stamp, t0, since)
+            pose = self.vehicle_pose_for(msg, stamp, since)
+            if pose is None:
+                return False
+            fmt, run = BOXES_FORMAT, lambda inp: boxes.run_boxes(self.det, inp, *pose, self.seq)
+        else:
+            fmt, run = self.wire.format, lambda inp: core.run_infra(self.cfg, self.model, inp, self.seq, self.wire)
         try:
             T_world_cam = join_camera(self.T_world_cam, self.info[2])   # exact affine camera: pose + CameraInfo r
-            inp = core.InfraInput(bytes(msg.data), self.info[0], self.info[1], T_world_cam, stamp)
-            out = core.run_infra(self.cfg, self.model, inp, self.seq, self.wire)
+            out = run(core.InfraInput(bytes(msg.data), self.info[0], self.info[1], T_world_cam, stamp))
         except (CodecError, ValueError) as e:  # a bad image: skip the frame, stay up
             self.frames_failed += 1
             self.errors("frame", f"frame at stamp {stamp} skipped ({self.frames_failed} failed so far): "
                                  f"{type(e).__name__}: {e}")
             return True
-        self.publish(out.frame, self.wire.format, stamp, out.payload_bytes, out.model_ms, out.timings_ms, t0)
+        self.publish(out.frame, fmt, stamp, out.payload_bytes, out.model_ms, out.timings_ms, t0)
         return True
 
-    def on_image_boxes(self, msg: CompressedImage, stamp: int, t0: float, since: int | None) -> bool:
-        """wire boxes: run once the vehicle pose nearest the image stamp is decided (boxes.choose_pose)."""
+    def vehicle_pose_for(self, msg: CompressedImage, stamp: int, since: int | None):
+        """wire boxes: (pose stamp, T_world<-vehicle_lidar) nearest the image stamp once decided
+        (boxes.choose_pose), else None: the image is held (its wait timed) or skipped with one line."""
         since = time.monotonic_ns() if since is None else since
         d = boxes.choose_pose(self.vehicle_poses, stamp, time.monotonic_ns() - since, self.pose_wait_ns,
                               self.max_pose_age_ns)
@@ -206,26 +212,14 @@ class InfraNode(Node):
             self.hold(msg, "a newer image came while it waited for its vehicle pose", since)
             if self.hold_timer.is_canceled():
                 self.hold_timer.reset()
-            return False
+            return None
         if self.held is None and not self.hold_timer.is_canceled():
             self.hold_timer.cancel()
         if d.action == "skip":
             self.skipped += 1
             self.get_logger().warning(f"image at stamp {stamp} skipped: {d.reason} ({self.skipped} skipped so far)")
-            return False
-        pose_stamp, T_world_vl = d.pose
-        try:
-            T_world_cam = join_camera(self.T_world_cam, self.info[2])
-            inp = core.InfraInput(bytes(msg.data), self.info[0], self.info[1], T_world_cam, stamp)
-            out = boxes.run_boxes(self.det, inp, pose_stamp, T_world_vl, self.seq)
-        except (CodecError, ValueError) as e:  # a bad image: skip the frame, stay up
-            self.frames_failed += 1
-            self.errors("frame", f"frame at stamp {stamp} skipped ({self.frames_failed} failed so far): "
-                                 f"{type(e).__name__}: {e}")
-            return True
-        self.publish(out.frame, BOXES_FORMAT, stamp, len(out.frame) - BOX_HEADER - BOX_CRC, out.model_ms,
-                     out.timings_ms, t0)
-        return True
+            return None
+        return d.pose
 
     def publish(self, frame: bytes, fmt: str, stamp: int, payload_bytes: int, model_ms: float,
                 timings_ms: dict, t0: float) -> None:

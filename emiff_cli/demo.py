@@ -2,6 +2,7 @@
 
     emiff demo                                   synthetic pairs (cached), the shipped lite checkpoint, CPU
     emiff demo --data DAIR_ROOT --checkpoint CK --preset paper --device cuda      the same on real data
+    emiff demo --wire boxes --checkpoint VEH_ONLY_CK --infra-checkpoint INF_ONLY_CK  late fusion, same topics
 
 Steps: data (with no --data: `emiff sample` into a cache folder, reused; seed DEMO_SEED, not the shipped
 checkpoint's training seed; the val split scenes) -> `emiff convert` of the first --frames pairs -> four
@@ -36,9 +37,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, default=None, help="DAIR-V2X-C root (default: cached synthetic pairs)")
     p.add_argument("--split", default=None, help="split to replay (default: val)")
     p.add_argument("--checkpoint", default="", help="default: the shipped lite checkpoint")
+    p.add_argument("--infra-checkpoint", default="",
+                   help="the infrastructure node's checkpoint (default: --checkpoint); with --wire boxes an inf_only one")
     p.add_argument("--preset", default="", help="must match the checkpoint's (default: the checkpoint's)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    p.add_argument("--wire", default="fp32", help="fp32 (paper), fp16, int8-per-tensor, int8-per-channel")
+    p.add_argument("--wire", default="fp32", help="fp32 (paper), fp16, int8-per-tensor, int8-per-channel; boxes = "
+                   "late fusion (--checkpoint veh_only, --infra-checkpoint inf_only)")
     p.add_argument("--fast", action=argparse.BooleanOptionalAction, default=True,
                    help="the nodes' exact fast path (equal to eager within 1e-4; default on)")
     p.add_argument("--out", type=Path, default=Path("emiff_demo"), help="output folder (default ./emiff_demo)")
@@ -68,15 +72,29 @@ def ensure_data(data: Path | None) -> Path:
     return root
 
 
-def check_checkpoint(checkpoint: str, preset: str):
-    """Fail before starting any process: the checkpoint loads and its preset is the one asked for."""
+def check_checkpoint(checkpoint: str, preset: str, option: str = "--checkpoint", variant: str = ""):
+    """Fail before starting any process: the checkpoint loads, its preset is the one asked for and (with
+    `variant`) it is that variant."""
     from emiff_core.checkpoint import CheckpointError, load_checkpoint
     try:
         cfg, _, _ = load_checkpoint(checkpoint or None)
     except CheckpointError as e:
-        raise CheckpointUsage(f"--checkpoint: {e}") from None
+        raise CheckpointUsage(f"{option}: {e}") from None
     if preset and preset != cfg.preset:
-        raise CheckpointUsage(f"--preset {preset!r} does not match the checkpoint's preset {cfg.preset!r}")
+        raise CheckpointUsage(f"--preset {preset!r} does not match the {option} preset {cfg.preset!r}")
+    if variant and cfg.variant != variant:
+        raise CheckpointUsage(f"--wire boxes: {option} {checkpoint or '(shipped)'} is variant {cfg.variant!r}; "
+                              f"late fusion needs a {variant!r} one")
+    return cfg
+
+
+def check_checkpoints(a):
+    """The vehicle node's config (what the pictures are drawn with); with --wire boxes both variants checked."""
+    boxes = a.wire == "boxes"
+    cfg = check_checkpoint(a.checkpoint, a.preset, "--checkpoint", "veh_only" if boxes else "")
+    if boxes or a.infra_checkpoint:
+        check_checkpoint(a.infra_checkpoint or a.checkpoint, a.preset or cfg.preset, "--infra-checkpoint",
+                         "inf_only" if boxes else "")
     return cfg
 
 
@@ -84,7 +102,7 @@ def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) ->
     from emiff_cli.launch import Proc
     from emiff_core.device import cores_available
     from ros_runtime.ros_env import ros_env
-    from msg_codec.topics import GT_BOXES
+    from msg_codec.topics import GT_BOXES, VEHICLE_POSE
     from replay.convert import TOPIC_TYPES
     py, env = sys.executable, ros_env()
     # both nodes share this host's cores: half each (1 on 2 cores), so their thread teams never oversubscribe
@@ -94,16 +112,21 @@ def processes(a, input_mcap: Path, rec_path: Path, logs: Path, n_frames: int) ->
     threads = max(1, cores_available() // 2)
     node = ["-p", f"device:={a.device}", "-p", "sensor_qos:=reliable", "-p", f"fast:={str(a.fast).lower()}",
             "-p", f"threads:={threads}"]  # `-p x:=` (empty) parses as no value
-    node += [arg for k in ("checkpoint", "preset") if getattr(a, k) for arg in ("-p", f"{k}:={getattr(a, k)}")]
+    node += ["-p", f"preset:={a.preset}"] if a.preset else []
+    vehicle_ck = ["-p", f"checkpoint:={a.checkpoint}"] if a.checkpoint else []
+    infra_ck = ["-p", f"checkpoint:={a.infra_checkpoint or a.checkpoint}"] if a.infra_checkpoint or a.checkpoint else []
     inputs = [t for t in TOPIC_TYPES if t != GT_BOXES]
     record = [FEATURE, DETECTIONS, DIAGNOSTICS, *inputs, GT_BOXES]
     # the replay starts when each input has its two readers (its node and the recorder) and GT its one (the
-    # recorder): a node still discovering would miss the first frame and the vehicle would wait WAIT_MS for it
-    readers = [arg for t in inputs for arg in ("--readers", f"{t}=2")]
+    # recorder): a node still discovering would miss the first frame and the vehicle would wait WAIT_MS for it.
+    # With --wire boxes the infrastructure node reads the vehicle pose too (it sends boxes in the vehicle frame).
+    readers = [arg for t in inputs
+               for arg in ("--readers", f"{t}={3 if a.wire == 'boxes' and t == VEHICLE_POSE else 2}")]
     return [
-        Proc("infra", [py, "-m", "emiff_infra_node", "--ros-args", *node, "-p", f"wire:={a.wire}"], env, logs / "infra.log"),
-        Proc("vehicle", [py, "-m", "emiff_vehicle_node", "--ros-args", *node, "-p", f"wait_ms:={WAIT_MS}"], env,
-             logs / "vehicle.log"),
+        Proc("infra", [py, "-m", "emiff_infra_node", "--ros-args", *node, *infra_ck, "-p", f"wire:={a.wire}"], env,
+             logs / "infra.log"),
+        Proc("vehicle", [py, "-m", "emiff_vehicle_node", "--ros-args", *node, *vehicle_ck, "-p", f"wait_ms:={WAIT_MS}"],
+             env, logs / "vehicle.log"),
         Proc("record", [py, "-m", "emiff_cli", "record", *record, "-o", str(rec_path), "--discover-timeout", "300"],
              env, logs / "record.log"),
         Proc("replay", [py, "-m", "emiff_cli", "replay", str(input_mcap), "--lock-step", DETECTIONS, "--rate",
@@ -212,7 +235,7 @@ def run(a) -> dict:
     root = ensure_data(a.data)
     split = a.split or "val"
     limit = a.frames or None
-    cfg = check_checkpoint(a.checkpoint, a.preset)
+    cfg = check_checkpoints(a)
     pairs = load_pairs(root, split=split, limit=limit)
     if not pairs:
         raise DemoError(f"split {split!r} of {root} has no frames")
@@ -227,7 +250,8 @@ def run(a) -> dict:
     if exit_status(codes) or not rec_path.is_file():
         raise DemoError(f"a process failed (exit codes {codes}); see the logs in {logs}")
     finalize_recording(rec_path, input_mcap, mcap, {"data": str(root), "split": split, "frames": str(len(pairs)),
-                                                    "checkpoint": a.checkpoint, "wire": a.wire, "device": a.device})
+                                                    "checkpoint": a.checkpoint, "infra_checkpoint": a.infra_checkpoint,
+                                                    "wire": a.wire, "device": a.device})
     summary, rec = summarize(mcap, pairs, out / "results")
     summary.update(pictures=str(draw_frames(rec, pairs, cfg, out)), wall_s=round(time.monotonic() - t0, 1),
                    preset=cfg.preset, wire=a.wire, split=split, exit_codes=codes)

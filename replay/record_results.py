@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from msg_codec.box_frame import CRC_SIZE as BOX_CRC_SIZE, HEADER_SIZE as BOX_HEADER_SIZE, is_box_format
 from msg_codec.feature_frame import CRC_SIZE, HEADER_SIZE
 from msg_codec.signing import SUFFIX as SIGNED_SUFFIX, TRAILER_SIZE
 from msg_codec.topics import DETECTIONS, DIAGNOSTICS, FEATURE
@@ -88,8 +89,8 @@ def read_recording(path, pairs_from=None) -> Recording:
         elif m.topic == FEATURE:
             stamp = stamp_to_ns(msg.header.stamp)
             sig = TRAILER_SIZE if msg.format.endswith(SIGNED_SUFFIX) else 0    # a signature is not payload
-            rec.features.setdefault(stamp, (len(msg.data) - HEADER_SIZE - CRC_SIZE - sig,
-                                            len(exact_cdr(m.data, type(msg)))))
+            framing = BOX_HEADER_SIZE + BOX_CRC_SIZE if is_box_format(msg.format) else HEADER_SIZE + CRC_SIZE
+            rec.features.setdefault(stamp, (len(msg.data) - framing - sig, len(exact_cdr(m.data, type(msg)))))
         else:
             boxes, scores, stamp = marker_array_to_boxes(msg)
             if stamp not in ids:

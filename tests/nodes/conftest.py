@@ -53,6 +53,24 @@ def make_tiny_checkpoint(path: Path):
     return save_checkpoint(path, model, cfg)
 
 
+def make_lf_checkpoints(folder: Path) -> tuple[Path, Path]:
+    """tiny veh_only and inf_only checkpoints for late fusion (wire boxes): FOLDER/veh_only.pt, inf_only.pt."""
+    import torch
+    from emiff_core.checkpoint import save_checkpoint
+    from emiff_core.model.config import resolve
+    from emiff_core.model.detector import EmiffDetector
+    paths = []
+    for variant in ("veh_only", "inf_only"):
+        torch.manual_seed(5)
+        cfg = resolve("tiny", variant, score_thr=0.4)   # fewer boxes near a threshold than the 0.2 of tiny_set
+        model = EmiffDetector(cfg)
+        with torch.no_grad():   # boxes must come out of an untrained head (as the tiny_set checkpoint)
+            torch.nn.init.normal_(model.vehicle.head.conv_cls.weight, std=CLS_INIT_STD)
+            model.vehicle.head.conv_cls.bias.fill_(CLS_BIAS)
+        paths.append(save_checkpoint(folder / f"{variant}.pt", model, cfg))
+    return paths[0], paths[1]
+
+
 @pytest.fixture(scope="session")
 def tiny_set(tmp_path_factory) -> TinySet:
     from emiff_core.data import load_pairs

@@ -70,3 +70,35 @@ def test_synthetic_cache_is_made_once_then_reused(tmp_path, monkeypatch):
     stamp = info.stat().st_mtime_ns
     assert demo.ensure_data(None) == root and info.stat().st_mtime_ns == stamp     # reused, not rewritten
     assert demo.ensure_data(tmp_path / "given") == tmp_path / "given"              # --data wins
+
+
+def test_demo_late_fusion_over_the_same_topics(ros_domain, tiny_set, tmp_path):
+    """--wire boxes: the infrastructure node sends its inf_only boxes on the feature topic, the vehicle fuses
+    them with its veh_only boxes; the summary and the results count the boxes' bytes (64 B each) as AB."""
+    from tests.nodes.conftest import make_lf_checkpoints
+    veh, inf = make_lf_checkpoints(tmp_path)
+    out = tmp_path / "demo"
+    res = subprocess.run([sys.executable, "-m", "emiff_cli", "demo", "--data", str(tiny_set.root), "--wire", "boxes",
+                          "--checkpoint", str(veh), "--infra-checkpoint", str(inf), "--frames", str(N),
+                          "--out", str(out), "--json"], env=ros_domain, capture_output=True, text=True, timeout=400)
+    assert res.returncode == 0, res.stderr[-3000:]
+    s = json.loads(res.stdout.strip().splitlines()[-1])
+    assert (s["frames"], s["fused"], s["wire"]) == (N, N, "boxes")
+    with open(s["mcap"], "rb") as f:
+        feats = [msg for _, ch, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
+                 if ch.topic == "/infrastructure/emiff/feature"]
+    assert len(feats) == N and all(m.format == "emiff_boxes/v1" for m in feats)
+    payloads = [len(m.data) - 164 for m in feats]
+    assert all(b % 64 == 0 for b in payloads) and any(payloads)
+    assert abs(s["feature_payload_bytes"] - sum(payloads) / N) < 1e-6
+    costs = sorted(json.loads(r.read_text())["ab_cost"] for r in (out / "results").glob("*.json"))
+    assert costs == sorted(payloads)
+
+
+def test_demo_late_fusion_refuses_a_feature_checkpoint_before_starting(tiny_set, tmp_path):
+    res = subprocess.run([sys.executable, "-m", "emiff_cli", "demo", "--data", str(tiny_set.root), "--wire", "boxes",
+                          "--checkpoint", str(tiny_set.checkpoint), "--out", str(tmp_path / "demo")],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines()[-1].endswith("is variant 'emiff'; late fusion needs a 'veh_only' one")
+    assert not (tmp_path / "demo" / "logs" / "infra.log").exists()

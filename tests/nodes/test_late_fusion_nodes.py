@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from emiff_infra_node.boxes import choose_pose
+from tests.nodes.conftest import make_lf_checkpoints
 
 MS = 1_000_000
 
@@ -36,21 +37,6 @@ def test_choose_pose_takes_the_nearest_sample_once_it_is_known():
     assert d.action == "skip" and "400 ms" in d.reason
 
 
-def _checkpoint(path, variant):
-    import torch
-    from emiff_core.checkpoint import save_checkpoint
-    from emiff_core.model.config import resolve
-    from emiff_core.model.detector import EmiffDetector
-    from tests.nodes.conftest import CLS_BIAS, CLS_INIT_STD
-    torch.manual_seed(5)
-    cfg = resolve("tiny", variant, score_thr=0.4)   # fewer boxes near a threshold than the 0.2 of tiny_set
-    model = EmiffDetector(cfg)
-    with torch.no_grad():   # boxes must come out of an untrained head (as the tiny_set checkpoint)
-        torch.nn.init.normal_(model.vehicle.head.conv_cls.weight, std=CLS_INIT_STD)
-        model.vehicle.head.conv_cls.bias.fill_(CLS_BIAS)
-    return save_checkpoint(path, model, cfg)
-
-
 def test_boxes_wire_online_equals_offline_late_fusion(ros_domain, tiny_set, tmp_path):
     import torch
     from emiff_cli.launch import Launcher
@@ -60,7 +46,7 @@ def test_boxes_wire_online_equals_offline_late_fusion(ros_domain, tiny_set, tmp_
     from msg_codec.markers import marker_array_to_boxes
     from tests.nodes.harness import (DETECTIONS, DIAGNOSTICS, Bus, lockstep_replay, start_node, stop, vehicle_diag,
                                      wait_ready)
-    veh, inf = _checkpoint(tmp_path / "veh_only.pt", "veh_only"), _checkpoint(tmp_path / "inf_only.pt", "inf_only")
+    veh, inf = make_lf_checkpoints(tmp_path)
     cpu = torch.device("cpu")
     offline = predict_late_fusion(load_model(veh, cpu), load_model(inf, cpu), tiny_set.pairs, cpu, progress=False)
     want = [offline[p.vehicle_id] for p in tiny_set.pairs]

@@ -65,6 +65,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-noise-m", type=float, default=0.0,
                    help="--checkpoint/--late-fusion: Gaussian x/y translation error (sigma, metres) on the infra pose")
     p.add_argument("--seed", type=int, default=0, help="seed of the pose noise (per frame)")
+    p.add_argument("--lf-infra-score", type=float, default=None, metavar="F",
+                   help="--late-fusion: score factor of an infrastructure box no vehicle box matched (default 0.4, "
+                        "OpenDAIRV2X's; 1.0 keeps the roadside's scores)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--protocol", choices=PROTOCOLS, default="dair", help="dair (OpenDAIRV2X) or emiff (docs/evaluation.md#emiffs-protocol)")
     p.add_argument("--json", action="store_true", help="print the result object as the last line")
@@ -96,6 +99,8 @@ def _run_models(args, pairs, out: Path) -> Path:
         return out
     from emiff_core.late_fusion import predict_late_fusion
     veh, inf = args.models
+    if args.lf_infra_score is not None:
+        kw["unmatched_infra_score"] = args.lf_infra_score
     predict_late_fusion(veh, inf, pairs, device, out_dir=out, **kw)
     return out
 
@@ -152,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.pose_noise_m < 0 or not math.isfinite(args.pose_noise_m):
             raise _Exit(f"emiff eval: --pose-noise-m {args.pose_noise_m}: expected a finite sigma >= 0 (metres)", 2)
+        if args.lf_infra_score is not None and (args.late_fusion is None or not 0 <= args.lf_infra_score <= 1):
+            raise _Exit(f"emiff eval: --lf-infra-score {args.lf_infra_score}: expected a factor in [0, 1] with "
+                        "--late-fusion", 2)
         args.models = _load_models(args)   # a bad checkpoint fails in one line before the split is read
         pairs = load_pairs(args.data, args.split, split_file=args.split_file, async_k=args.async_k)
         if not pairs:

@@ -102,16 +102,17 @@ def match(inf_corners: np.ndarray, veh_corners: np.ndarray) -> tuple[np.ndarray,
     return rows[keep], cols[keep]
 
 
-def merge(veh_boxes: np.ndarray, veh_scores: np.ndarray, inf_boxes: np.ndarray,
-          inf_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def merge(veh_boxes: np.ndarray, veh_scores: np.ndarray, inf_boxes: np.ndarray, inf_scores: np.ndarray,
+          unmatched_infra_score: float = UNMATCHED_INFRA_SCORE) -> tuple[np.ndarray, np.ndarray]:
     """Both sides' (N, 7) boxes in vehicle_lidar and (N,) scores -> merged (M, 7) boxes and (M,) scores:
-    matched pairs (vehicle box and score), unmatched vehicle boxes, unmatched infra boxes at score x 0.4."""
+    matched pairs (vehicle box and score), unmatched vehicle boxes, unmatched infra boxes at score x
+    unmatched_infra_score (the toolkit's 0.4)."""
     veh_boxes, inf_boxes = (np.asarray(b, np.float64).reshape(-1, 7) for b in (veh_boxes, inf_boxes))
     veh_scores, inf_scores = (np.asarray(s, np.float64).reshape(-1) for s in (veh_scores, inf_scores))
     ii, _ = match(corners_mmdet3d(inf_boxes), corners_mmdet3d(veh_boxes))
     rest = np.setdiff1d(np.arange(len(inf_boxes)), ii)
     boxes = np.concatenate([veh_boxes, inf_boxes[rest]], axis=0)
-    scores = np.concatenate([veh_scores, inf_scores[rest] * UNMATCHED_INFRA_SCORE])
+    scores = np.concatenate([veh_scores, inf_scores[rest] * unmatched_infra_score])
     return boxes, scores
 
 
@@ -131,7 +132,8 @@ def move_boxes(boxes: np.ndarray, M: np.ndarray) -> np.ndarray:
 
 @torch.no_grad()
 def predict_late_fusion(veh_model, inf_model, pairs, device, out_dir=None, pose_noise_m: float = 0.0,
-                        seed: int = 0, progress: bool = True) -> dict:
+                        seed: int = 0, progress: bool = True,
+                        unmatched_infra_score: float = UNMATCHED_INFRA_SCORE) -> dict:
     """Run a veh_only and an inf_only detector on `pairs`, merge per frame; -> the evaluator's dict
     {vehicle_id: (corners, labels, scores, ab_bytes)}; out_dir: also write the result JSONs."""
     from dataclasses import replace
@@ -151,7 +153,7 @@ def predict_late_fusion(veh_model, inf_model, pairs, device, out_dir=None, pose_
         if pose_noise_m > 0:
             bi.inf = replace(bi.inf, E=perturb_infra_pose(bi.inf.E, pose_noise_m, np.random.default_rng([seed, k])))
         dv, di = predict_batch(veh_model, bv)[0][0], predict_batch(inf_model, bi)[0][0]
-        boxes, scores = merge(dv.boxes, dv.scores, di.boxes, di.scores)
+        boxes, scores = merge(dv.boxes, dv.scores, di.boxes, di.scores, unmatched_infra_score)
         ab = transmitted_bytes(len(di))
         if out_dir is not None:
             write_results(out_dir, bv.vehicle_ids[0], boxes, scores, ab)

@@ -83,3 +83,19 @@ def test_late_fusion_end_to_end(tmp_path, data_root, capsys):
     assert eval_main(["--late-fusion", str(inf), str(veh), "--data", str(data_root), "--split", "all",
                       "--device", "cpu", "--out", str(tmp_path / "bad"), "--no-progress"]) == 1
     assert "needs a veh_only and an inf_only" in capsys.readouterr().err
+
+
+def test_lf_infra_score_is_a_factor_for_late_fusion_only(tmp_path, data_root, capsys):
+    veh, inf = _ck(tmp_path, "veh_only"), _ck(tmp_path, "inf_only")
+    assert eval_main(["--late-fusion", str(veh), str(inf), "--data", str(data_root), "--lf-infra-score", "1.5"]) == 2
+    assert "--lf-infra-score 1.5: expected a factor in [0, 1] with --late-fusion" in capsys.readouterr().err
+    assert eval_main(["--checkpoint", str(veh), "--data", str(data_root), "--lf-infra-score", "1.0"]) == 2
+    outs = {}
+    for f in ("0.4", "1.0"):
+        outs[f] = tmp_path / f
+        assert eval_main(["--late-fusion", str(veh), str(inf), "--data", str(data_root), "--split", "all",
+                          "--device", "cpu", "--out", str(outs[f]), "--no-progress", "--lf-infra-score", f]) == 0
+    a = [json.loads(p.read_text()) for p in sorted(outs["0.4"].glob("[0-9]*.json"))]
+    b = [json.loads(p.read_text()) for p in sorted(outs["1.0"].glob("[0-9]*.json"))]
+    assert [len(r["scores_3d"]) for r in a] == [len(r["scores_3d"]) for r in b]
+    assert any(sum(rb["scores_3d"]) > sum(ra["scores_3d"]) + 1e-6 for ra, rb in zip(a, b))

@@ -44,6 +44,8 @@ def test_hand_made_merge():
     np.testing.assert_allclose(scores[:2], veh_s)                           # ... and the vehicle's scores
     np.testing.assert_allclose(boxes[2:], inf[[2, 3]])
     np.testing.assert_allclose(scores[2:], [0.2, 0.12])
+    _, kept = merge(veh, veh_s, inf, inf_s, unmatched_infra_score=1.0)    # the roadside's own scores
+    np.testing.assert_allclose(kept, [0.9, 0.6, 0.5, 0.3])
 
 
 def test_one_to_one_and_empty_sides():

@@ -40,6 +40,7 @@ def parse_point(text: str) -> tuple[int, int]:
 
 def train_point(a, ccr: int, scr: int, run: Path) -> None:
     from emiff_cli.train import main as train_main
+    from emiff_core.train import STOPPED
     if (run / "trained.json").exists():
         return
     argv = ["--preset", a.preset, "--variant", a.variant, "--data", a.data, "--split", a.split, "--out", str(run),
@@ -47,7 +48,10 @@ def train_point(a, ccr: int, scr: int, run: Path) -> None:
             *(["--limit", str(a.limit)] if a.limit else []), *(["--max-steps", str(a.max_steps)] if a.max_steps else []),
             *(["--resume"] if (run / "last.pt").exists() else []), *a.set_args, *a.train_arg]
     print("emiff train " + " ".join(argv), file=sys.stderr)
-    if train_main(argv) != 0:
+    rc = train_main(argv)
+    if rc == STOPPED:   # Ctrl-C / SIGTERM: last.pt is saved, the point is not finished
+        raise SystemExit(f"compression_curve: stopped while training {run}; the same command resumes it")
+    if rc != 0:
         raise SystemExit(f"compression_curve: training {run} failed (see above); fix and rerun to resume")
     (run / "trained.json").write_text(json.dumps({"argv": argv}))
 

@@ -310,7 +310,15 @@ def run(r: Run, n_pairs: int, start: tuple[int, int, int]) -> int:
             print(f"emiff train: {r.world} ranks agree after step {step}: weights sha256 {digest}", file=sys.stderr)
         dist.barrier()
         dist.destroy_process_group()
+    if step < r.total_steps:   # stopped by SIGINT/SIGTERM: a script must not take the run for finished
+        if r.rank == 0:
+            print(f"emiff train: stopped at step {step} of {r.total_steps}; {r.out / 'last.pt'} saved, "
+                  "the same command with --resume goes on", file=sys.stderr)
+        return STOPPED
     return 0
+
+
+STOPPED = 130     # the exit status of a run stopped by SIGINT/SIGTERM before its last step (128 + SIGINT)
 
 
 class StopFlag:

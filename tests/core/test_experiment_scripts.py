@@ -54,3 +54,30 @@ def test_wire_ap_and_robustness_on_the_shipped_checkpoint(tmp_path, data_root):
     assert [(x["axis"], x["value"]) for x in rows] == [("async_k", 0), ("async_k", 1), ("pose_noise_m", 1.0)]
     assert all(x["frames"] == 2 for x in rows)                           # --limit applies after the async filter
     assert cv2.imread(str(tmp_path / "r" / "robustness.png")).shape == (360, 1280, 3)
+
+
+def test_compression_curve_stopped_point_is_not_taken_for_finished(tmp_path, data_root):
+    """SIGINT while a point trains: last.pt is saved, no trained.json, a one-line message; the same command
+    resumes the point from its step instead of scoring a half-trained run."""
+    import signal
+    import time
+    args = ["--data", str(data_root), "--split", "all", "--val-split", "all", "--preset", "tiny", "--points", "16:4",
+            "--epochs", "50", "--limit", "1", "--val-limit", "2", "--train-arg=--repeat=1", *SMALL, "--out", str(tmp_path)]
+    proc = subprocess.Popen([sys.executable, str(ROOT / "bench" / "compression_curve.py"), *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    metrics = tmp_path / "ccr16_scr4" / "metrics.jsonl"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and not (metrics.is_file() and metrics.read_text().strip()):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 1, err[-2000:]
+    assert err.strip().splitlines()[-1].startswith("compression_curve: stopped while training")
+    run = tmp_path / "ccr16_scr4"
+    assert (run / "last.pt").is_file() and not (run / "trained.json").exists() and not (run / "score.json").exists()
+    done = len(metrics.read_text().splitlines())
+    r = _bench("compression_curve.py", *args, "--max-steps", str(done + 1))   # one more step, then score
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "--resume" in r.stderr and (run / "trained.json").is_file()
+    steps = [json.loads(x)["step"] for x in metrics.read_text().splitlines()]
+    assert steps == list(range(1, done + 2))

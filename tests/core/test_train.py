@@ -168,7 +168,8 @@ def test_sigterm_saves_last_checkpoint_at_a_step(data_root, tmp_path):
         time.sleep(0.2)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err[-2000:]
+    assert proc.returncode == 130, err[-2000:]     # not finished: a script calling it must not go on
+    assert "stopped at step" in err and "--resume" in err
     steps = [json.loads(x)["step"] for x in metrics.read_text().splitlines()]
     _, _, extra = load_checkpoint(out / "last.pt")
     assert 1 <= extra["step"] == steps[-1] < 100 and steps == list(range(1, len(steps) + 1))

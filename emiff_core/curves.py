@@ -41,6 +41,9 @@ def plot_lines(series: list[tuple[str, np.ndarray, np.ndarray]], title: str, xla
     x0, x1 = (x0 - 0.5, x1 + 0.5) if x1 - x0 < 1e-9 else (x0, x1)
     pad = max((y1 - y0) * 0.08, 1e-6)
     y0, y1 = y0 - pad, y1 + pad
+    legend_px = 16 * (len(series) + len(markers)) + 8    # keep the legend above the data, top right
+    f = min(legend_px / (H - 2 * M), 0.5)
+    y1 += (y1 - y0) * f / (1 - f)
 
     def px(x, y):
         u = M + (fx(np.asarray(x, float)) - x0) / (x1 - x0) * (W - 2 * M)

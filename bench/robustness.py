@@ -62,6 +62,9 @@ def draw(rows: list[dict], path: Path) -> None:
         series = []
         for name in dict.fromkeys(r["model"] for r in rows):
             sel = [r for r in rows if r["model"] == name and r["axis"] == axis]
+            sync = [r for r in rows if r["model"] == name and r["axis"] == "async_k" and r["value"] == 0]
+            if axis == "pose_noise_m" and sync and not any(r["value"] == 0 for r in sel):
+                sel = sync + sel    # k = 0 is the same frames without noise: the curve's sigma = 0 point
             series.append((f"{name} BEV@0.5", np.array([r["value"] for r in sel]), np.array([r["ap_bev_0.5"] for r in sel])))
         panels.append(plot_lines(series, f"AP_BEV@0.5 vs {axis}", xlabel, "AP %"))
     cv2.imwrite(str(path), np.concatenate(panels, axis=1))

@@ -55,17 +55,21 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def curve(rows: list[dict], name: str, axis: str) -> tuple[np.ndarray, np.ndarray]:
+    """One model's AP_BEV@0.5 against one axis -> (x (N,), y (N,)). The pose curve starts at sigma = 0 with the
+    k = 0 row when it has no sigma = 0 row of its own: k = 0 is the same frames without any noise."""
+    sel = [r for r in rows if r["model"] == name and r["axis"] == axis]
+    sync = [r for r in rows if r["model"] == name and r["axis"] == "async_k" and r["value"] == 0]
+    if axis == "pose_noise_m" and sync and not any(r["value"] == 0 for r in sel):
+        sel = sync + sel
+    return np.array([r["value"] for r in sel], float), np.array([r["ap_bev_0.5"] for r in sel], float)
+
+
 def draw(rows: list[dict], path: Path) -> None:
     from emiff_core.curves import plot_lines
     panels = []
     for axis, xlabel in (("async_k", "k (frames of delay)"), ("pose_noise_m", "sigma (m)")):
-        series = []
-        for name in dict.fromkeys(r["model"] for r in rows):
-            sel = [r for r in rows if r["model"] == name and r["axis"] == axis]
-            sync = [r for r in rows if r["model"] == name and r["axis"] == "async_k" and r["value"] == 0]
-            if axis == "pose_noise_m" and sync and not any(r["value"] == 0 for r in sel):
-                sel = sync + sel    # k = 0 is the same frames without noise: the curve's sigma = 0 point
-            series.append((f"{name} BEV@0.5", np.array([r["value"] for r in sel]), np.array([r["ap_bev_0.5"] for r in sel])))
+        series = [(f"{name} BEV@0.5", *curve(rows, name, axis)) for name in dict.fromkeys(r["model"] for r in rows)]
         panels.append(plot_lines(series, f"AP_BEV@0.5 vs {axis}", xlabel, "AP %"))
     cv2.imwrite(str(path), np.concatenate(panels, axis=1))
 
